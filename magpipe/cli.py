@@ -1,0 +1,172 @@
+"""The magpipe command line: a thin click layer over the library.
+
+Each command parses its options, makes one library call and prints what it did
+on stderr (data and result summaries on stdout).  Library errors become
+``Error: ...`` with exit code 1 (3 for a failed report gate); usage errors are
+click's own (exit 2).  Heavy modules are imported inside the commands.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+
+import click
+
+from . import __version__
+from .errors import MagpipeError
+
+HARMONICS_HELP = "comma-separated harmonics, e.g. 1,5, or 'auto' (chosen by held-out residual)"
+
+
+class _Group(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except MagpipeError as exc:
+            if ctx.meta.get("magpipe.verbose"):
+                traceback.print_exc()
+            err = click.ClickException(str(exc))
+            err.exit_code = exc.exit_code
+            raise err from None
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except KeyboardInterrupt:
+            raise click.Abort() from None
+        except Exception as exc:
+            if ctx.meta.get("magpipe.verbose"):
+                raise
+            raise click.ClickException(
+                f"internal error: {type(exc).__name__}: {exc} (run with -v for the traceback)"
+            ) from None
+
+
+def _say(msg):
+    click.echo(msg, err=True)
+
+
+def _harmonics(value):
+    if value == "auto":
+        return "auto"
+    try:
+        hs = tuple(int(h) for h in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected e.g. 1,5 or auto; got {value!r}") from None
+    if any(h < 1 for h in hs):
+        raise click.BadParameter(f"harmonics must be positive; got {value!r}")
+    return hs
+
+
+def _mapping(pairs):
+    out = {}
+    for p in pairs:
+        if "=" not in p:
+            raise click.BadParameter(f"expected CHANNEL=COLUMN; got {p!r}", param_hint="--map")
+        k, v = p.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="magpipe")
+@click.option("-v", "--verbose", is_flag=True, help="Show tracebacks of errors.")
+@click.pass_context
+def main(ctx, verbose):
+    """magpipe: positions of a planar stage from Hall sensors over a magnet array.
+
+    A pipeline over logged data: ingest or simulate raw Hall logs, fit the field
+    model, estimate trajectories, unwrap periods, calibrate, and report.
+    """
+    ctx.meta["magpipe.verbose"] = verbose
+
+
+@main.command()
+@click.argument("raw")
+@click.option("--layout", "layout", required=True, help="Layout JSON or built-in name (kawato3, linear4).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
+@click.option("--map", "maps", multiple=True, metavar="CHANNEL=COLUMN",
+              help="Read a channel (or x_mm, y_mm, theta_rad) from another column; repeatable.")
+@click.option("--time-col", default=None, help="Time column (default t_s, t, time or timestamp).")
+@click.option("--time-unit", default="s", show_default=True, help="Unit of the time column: s, ms, us or ns.")
+@click.option("--scale", default=1.0, show_default=True, type=float,
+              help="Multiply readings by this to get volts (0.001 for mV).")
+def ingest(raw, layout, output, maps, time_col, time_unit, scale):
+    """Convert a raw CSV, Parquet or MCAP Hall log (or - for stdin) into a magpipe log."""
+    from .ingest import ingest as run
+
+    res = run(raw, layout, output, mapping=_mapping(maps), time_col=time_col,
+              time_unit=time_unit, scale=scale)
+    _say(res.summary())
+
+
+@main.command()
+@click.option("--layout", default="kawato3", show_default=True, help="Layout JSON or built-in name.")
+@click.option("--trajectory", default="zigzag", show_default=True,
+              help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet of t_s, x_mm, y_mm[, theta_rad].")
+@click.option("--rate", "rate_hz", default=800.0, show_default=True, help="Sampling rate, Hz.")
+@click.option("--duration", "duration_s", default=10.0, show_default=True, help="Length, s.")
+@click.option("--seed", default=1, show_default=True, help="Seed of every random draw.")
+@click.option("--field", "field_kind", type=click.Choice(["fourier", "halbach"]), default="fourier",
+              show_default=True, help="Fourier model or physical Halbach matrix (magpylib).")
+@click.option("--basis", type=click.Choice(["separable", "full"]), default="separable",
+              show_default=True, help="Fourier field: basis.")
+@click.option("--harmonics", default="1,5", show_default=True, help="Fourier field: harmonics.")
+@click.option("--amplitude-v", default=0.4, show_default=True, help="Fourier field: fundamental amplitude, V.")
+@click.option("--noise-mv", default=1.0, show_default=True, help="White reading noise, mV rms.")
+@click.option("--offset-mv", default=0.0, show_default=True, help="Channel offsets, mV (1 sigma).")
+@click.option("--gain-error", default=0.0, show_default=True, help="Relative gain errors (1 sigma).")
+@click.option("--misalign-deg", default=0.0, show_default=True, help="Sensor axis misalignment, deg (1 sigma).")
+@click.option("--sensor-pos-error-mm", default=0.0, show_default=True,
+              help="Sensor position errors on the platen, mm (1 sigma).")
+@click.option("--pitches", default=10, show_default=True, help="Halbach: array size in pitches.")
+@click.option("--gap-mm", default=None, type=float, help="Halbach: air gap, mm (default: the layout's).")
+@click.option("--remanence-spread", default=0.0, show_default=True, help="Halbach: per-magnet remanence spread (0.01 = 1%).")
+@click.option("--direction-error-deg", default=0.0, show_default=True, help="Halbach: magnetization direction error, deg.")
+@click.option("--magnet-pos-error-mm", default=0.0, show_default=True, help="Halbach: magnet position error, mm.")
+@click.option("--magnet-seed", default=0, show_default=True, help="Halbach: seed of the fabrication errors.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
+def simulate(layout, trajectory, rate_hz, duration_s, seed, field_kind, basis, harmonics,
+             amplitude_v, noise_mv, offset_mv, gain_error, misalign_deg, sensor_pos_error_mm,
+             pitches, gap_mm, remanence_spread, direction_error_deg, magnet_pos_error_mm,
+             magnet_seed, output):
+    """Simulate a Hall log with the truth in its reference columns."""
+    import math
+
+    from .layout import load_layout
+    from .simulate import Imperfections
+    from .simulate import simulate as run
+
+    lay = load_layout(layout)
+    hs = _harmonics(harmonics)
+    if hs == "auto":
+        raise click.BadParameter("simulate needs explicit harmonics", param_hint="--harmonics")
+    imp = Imperfections(noise_v=noise_mv * 1e-3, offset_v=offset_mv * 1e-3, gain=gain_error,
+                        misalign_rad=math.radians(misalign_deg), position_mm=sensor_pos_error_mm)
+    halbach = None
+    if field_kind == "halbach":
+        from .field.halbach import HalbachConfig
+
+        halbach = HalbachConfig(pitch_mm=lay.pitch_mm, n_pitches=pitches,
+                                gap_mm=lay.gap_mm if gap_mm is None else gap_mm,
+                                remanence_spread=remanence_spread,
+                                direction_error_deg=direction_error_deg,
+                                position_error_mm=magnet_pos_error_mm, seed=magnet_seed)
+    res = run(lay, output, trajectory=trajectory, rate_hz=rate_hz, duration_s=duration_s,
+              seed=seed, field=field_kind, basis=basis, harmonics=hs, amplitude_v=amplitude_v,
+              imperfections=imp, halbach=halbach)
+    _say(res.summary())
+
+
+@main.command()
+@click.argument("log", type=click.Path(dir_okay=False))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Model JSON to write.")
+@click.option("--harmonics", default="1,5", show_default=True, help=HARMONICS_HELP)
+@click.option("--terms", "basis", type=click.Choice(["separable", "full", "auto"]), default="separable",
+              show_default=True, help="Basis: the seeds' separable form, the full 2D series, or auto.")
+@click.option("--gap-mm", default=None, type=float, help="Air gap the fit holds at (default: the layout's).")
+def fit(log, output, harmonics, basis, gap_mm):
+    """Fit the field model to a log's reference positions (batch least squares)."""
+    from .fit import fit as run
+
+    res = run(log, output, basis=basis, harmonics=_harmonics(harmonics), gap_mm=gap_mm)
+    click.echo(res.summary())

@@ -1,0 +1,1 @@
+"""Field models: the Fourier model fitted from data, and the physical Halbach matrix."""

@@ -1,0 +1,185 @@
+"""Numba kernels of the Fourier field model: readings and Jacobian at one pose.
+
+No checks in here: shapes and dtypes are fixed by :class:`magpipe.field.model.FieldModel`,
+which validates once and hands its arrays to every solver.
+
+A model has, per sensor ``s`` and world field component ``j`` (x, y, z), a Fourier
+series over the sensor's world position ``P = (X, Y) + R(theta) d_s``::
+
+    F_sj(P) = sum_t coef[s, j, t] * trig(sx_t, m_t k Px) * trig(sy_t, n_t k Py)
+
+with ``trig(0, .) = cos`` and ``trig(1, .) = sin``, ``k = 2 pi / pitch``.  A channel
+reads the body-frame component of its sensor's field plus an offset::
+
+    x axis:  off + cos(theta) F_x + sin(theta) F_y
+    y axis:  off - sin(theta) F_x + cos(theta) F_y
+    z axis:  off + F_z
+
+An optional residual map per sensor and component (a uniform cubic B-spline over
+world X, Y) adds to ``F_sj`` where it is defined (calibrated field models).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["predict", "predict_many", "crlb_info"]
+
+
+@njit(cache=True, inline="always")
+def _bspline3(u):
+    """Uniform cubic B-spline weights and derivatives at fractional offset u in [0, 1)."""
+    u2 = u * u
+    u3 = u2 * u
+    w0 = (1.0 - 3.0 * u + 3.0 * u2 - u3) / 6.0
+    w1 = (4.0 - 6.0 * u2 + 3.0 * u3) / 6.0
+    w2 = (1.0 + 3.0 * u + 3.0 * u2 - 3.0 * u3) / 6.0
+    w3 = u3 / 6.0
+    d0 = (-3.0 + 6.0 * u - 3.0 * u2) / 6.0
+    d1 = (-12.0 * u + 9.0 * u2) / 6.0
+    d2 = (3.0 + 6.0 * u - 9.0 * u2) / 6.0
+    d3 = 3.0 * u2 / 6.0
+    return w0, w1, w2, w3, d0, d1, d2, d3
+
+
+@njit(cache=True)
+def predict(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+            map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+    """Fill ``h_out`` (C,) readings in V and ``jac_out`` (C, 3) dV/d(X mm, Y mm, theta rad).
+
+    ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored there).
+    """
+    n_sensors = sensor_xy.shape[0]
+    n_terms = terms.shape[0]
+    X = pose[0]
+    Y = pose[1]
+    th = pose[2]
+    c = np.cos(th)
+    s = np.sin(th)
+    F = np.zeros((n_sensors, 3))
+    dFx = np.zeros((n_sensors, 3))
+    dFy = np.zeros((n_sensors, 3))
+    dPth = np.zeros((n_sensors, 2))
+    tcx = np.empty(hmax + 1)
+    tsx = np.empty(hmax + 1)
+    tcy = np.empty(hmax + 1)
+    tsy = np.empty(hmax + 1)
+    use_map = map_coef.shape[2] > 0
+    for si in range(n_sensors):
+        dx = sensor_xy[si, 0]
+        dy = sensor_xy[si, 1]
+        px = X + c * dx - s * dy
+        py = Y + s * dx + c * dy
+        dPth[si, 0] = -s * dx - c * dy
+        dPth[si, 1] = c * dx - s * dy
+        c1x = np.cos(k * px)
+        s1x = np.sin(k * px)
+        c1y = np.cos(k * py)
+        s1y = np.sin(k * py)
+        tcx[0] = 1.0
+        tsx[0] = 0.0
+        tcy[0] = 1.0
+        tsy[0] = 0.0
+        for h in range(1, hmax + 1):
+            tcx[h] = tcx[h - 1] * c1x - tsx[h - 1] * s1x
+            tsx[h] = tsx[h - 1] * c1x + tcx[h - 1] * s1x
+            tcy[h] = tcy[h - 1] * c1y - tsy[h - 1] * s1y
+            tsy[h] = tsy[h - 1] * c1y + tcy[h - 1] * s1y
+        for t in range(n_terms):
+            m = terms[t, 0]
+            n = terms[t, 2]
+            if terms[t, 1] == 0:
+                fx = tcx[m]
+                gx = -m * k * tsx[m]
+            else:
+                fx = tsx[m]
+                gx = m * k * tcx[m]
+            if terms[t, 3] == 0:
+                fy = tcy[n]
+                gy = -n * k * tsy[n]
+            else:
+                fy = tsy[n]
+                gy = n * k * tcy[n]
+            phi = fx * fy
+            phx = gx * fy
+            phy = fx * gy
+            for j in range(3):
+                a = coef[si, j, t]
+                if a != 0.0:
+                    F[si, j] += a * phi
+                    dFx[si, j] += a * phx
+                    dFy[si, j] += a * phy
+        outside[si] = 0
+        if use_map:
+            gu = (px - map_origin[si, 0]) / map_step
+            gv = (py - map_origin[si, 1]) / map_step
+            iu = int(np.floor(gu))
+            iv = int(np.floor(gv))
+            # spline support: coefficients iu..iu+3 cover [iu+1, iu+2) in knot units
+            if iu < 0 or iv < 0 or iu + 3 >= map_shape[si, 0] or iv + 3 >= map_shape[si, 1]:
+                outside[si] = 1
+            else:
+                u0, u1, u2, u3, du0, du1, du2, du3 = _bspline3(gu - iu)
+                v0, v1, v2, v3, dv0, dv1, dv2, dv3 = _bspline3(gv - iv)
+                wu = (u0, u1, u2, u3)
+                wv = (v0, v1, v2, v3)
+                du = (du0, du1, du2, du3)
+                dv = (dv0, dv1, dv2, dv3)
+                for j in range(3):
+                    acc = 0.0
+                    ax = 0.0
+                    ay = 0.0
+                    for a in range(4):
+                        for b in range(4):
+                            cc = map_coef[si, j, iu + a, iv + b]
+                            acc += cc * wu[a] * wv[b]
+                            ax += cc * du[a] * wv[b]
+                            ay += cc * wu[a] * dv[b]
+                    F[si, j] += acc
+                    dFx[si, j] += ax / map_step
+                    dFy[si, j] += ay / map_step
+    for ci in range(ch_sensor.shape[0]):
+        si = ch_sensor[ci]
+        ax = ch_axis[ci]
+        gth_x = dFx[si, 0] * dPth[si, 0] + dFy[si, 0] * dPth[si, 1]
+        gth_y = dFx[si, 1] * dPth[si, 0] + dFy[si, 1] * dPth[si, 1]
+        if ax == 0:
+            h_out[ci] = offset[ci] + c * F[si, 0] + s * F[si, 1]
+            jac_out[ci, 0] = c * dFx[si, 0] + s * dFx[si, 1]
+            jac_out[ci, 1] = c * dFy[si, 0] + s * dFy[si, 1]
+            jac_out[ci, 2] = -s * F[si, 0] + c * F[si, 1] + c * gth_x + s * gth_y
+        elif ax == 1:
+            h_out[ci] = offset[ci] - s * F[si, 0] + c * F[si, 1]
+            jac_out[ci, 0] = -s * dFx[si, 0] + c * dFx[si, 1]
+            jac_out[ci, 1] = -s * dFy[si, 0] + c * dFy[si, 1]
+            jac_out[ci, 2] = -c * F[si, 0] - s * F[si, 1] - s * gth_x + c * gth_y
+        else:
+            h_out[ci] = offset[ci] + F[si, 2]
+            jac_out[ci, 0] = dFx[si, 2]
+            jac_out[ci, 1] = dFy[si, 2]
+            jac_out[ci, 2] = dFx[si, 2] * dPth[si, 0] + dFy[si, 2] * dPth[si, 1]
+
+
+@njit(cache=True)
+def predict_many(poses, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+                 map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+    """Vectorized :func:`predict` over poses (N, 3) into h_out (N, C), jac_out (N, C, 3)."""
+    for i in range(poses.shape[0]):
+        predict(poses[i], sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+                map_coef, map_origin, map_step, map_shape, h_out[i], jac_out[i], outside[i])
+
+
+@njit(cache=True)
+def crlb_info(jac, inv_var, n_dof):
+    """Fisher information J^T W J (n_dof x n_dof) for one sample; NaN channels skipped."""
+    info = np.zeros((n_dof, n_dof))
+    for ci in range(jac.shape[0]):
+        w = inv_var[ci]
+        if w == 0.0:
+            continue
+        for a in range(n_dof):
+            ja = jac[ci, a] * w
+            for b in range(n_dof):
+                info[a, b] += ja * jac[ci, b]
+    return info

@@ -1,0 +1,297 @@
+"""The Fourier field model: terms, coefficients per sensor, offsets, noise, JSON I/O.
+
+See :mod:`magpipe.field.kernels` for the model's equations.  Coefficients are in
+volts (the sensor's sensitivity folded in), positions in mm, angles in rad.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from ..errors import FormatError, ModelError
+from ..layout import AXES, Layout
+from ..schema import read_json, validate
+
+__all__ = ["FieldModel", "ModelArrays", "make_terms", "load_model", "BASES"]
+
+BASES = ("separable", "full")
+FORMAT = "magpipe.model/1"
+
+
+def make_terms(basis, harmonics):
+    """Return the basis terms (T, 4) int64 rows ``(m, sx, n, sy)``; see kernels' docstring.
+
+    ``separable``: cos/sin of h k X and of h k Y for each harmonic h.
+    ``full``: every product trig(m k X) trig(n k Y) with m, n in {0} + harmonics.
+    """
+    hs = sorted({int(h) for h in harmonics})
+    if not hs or hs[0] < 1:
+        raise ModelError(f"harmonics must be positive integers; got {list(harmonics)}")
+    rows = []
+    if basis == "separable":
+        for h in hs:
+            rows += [(h, 0, 0, 0), (h, 1, 0, 0), (0, 0, h, 0), (0, 0, h, 1)]
+    elif basis == "full":
+        ms = [0, *hs]
+        for m in ms:
+            for sx in (0, 1) if m else (0,):
+                for n in ms:
+                    for sy in (0, 1) if n else (0,):
+                        if m == 0 and n == 0:
+                            continue
+                        rows.append((m, sx, n, sy))
+    else:
+        raise ModelError(f"basis must be one of {', '.join(BASES)}; got {basis!r}")
+    return np.array(rows, dtype=np.int64)
+
+
+class ModelArrays(NamedTuple):
+    """The model as fixed-shape arrays, in the argument order of the kernels."""
+
+    sensor_xy: np.ndarray  # (S, 2) mm, body frame
+    terms: np.ndarray  # (T, 4) int64
+    coef: np.ndarray  # (S, 3, T) V
+    offset: np.ndarray  # (C,) V
+    ch_sensor: np.ndarray  # (C,) int64
+    ch_axis: np.ndarray  # (C,) int64
+    k: float  # rad/mm
+    hmax: int
+    map_coef: np.ndarray  # (S, 3, Gx, Gy) V, or (S, 3, 0, 0) without maps
+    map_origin: np.ndarray  # (S, 2) mm
+    map_step: float  # mm
+    map_shape: np.ndarray  # (S, 2) int64
+
+
+@dataclass(frozen=True)
+class ResidualMap:
+    """Per-sensor cubic B-spline maps of the field left over by the Fourier model."""
+
+    step_mm: float
+    origin_mm: np.ndarray  # (S, 2) world position of coefficient [0, 0]'s knot
+    coef: np.ndarray  # (S, 3, Gx, Gy) V
+    info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FieldModel:
+    """A fitted field model for one sensor layout.
+
+    Attributes
+    ----------
+    layout : Layout
+    basis : str
+        ``separable`` or ``full``.
+    harmonics : tuple of int
+    coef : ndarray, shape (S, 3, T)
+        Coefficients of each sensor's world field components, V.
+    offset_v : ndarray, shape (C,)
+        Offset of each channel, V.
+    noise_v : ndarray, shape (C,)
+        Reading noise of each channel (rms), V; the fit's residual unless set.
+    gap_mm : float
+        Air gap the coefficients hold at.
+    fit_info : dict
+        Fit statistics (``residual_rms_v``, ``condition_number``, ...).
+    residual_map : ResidualMap or None
+    """
+
+    layout: Layout
+    basis: str
+    harmonics: tuple
+    coef: np.ndarray
+    offset_v: np.ndarray
+    noise_v: np.ndarray
+    gap_mm: float = 2.0
+    fit_info: dict = field(default_factory=dict)
+    residual_map: ResidualMap | None = None
+
+    @property
+    def terms(self):
+        """Basis terms (T, 4)."""
+        return make_terms(self.basis, self.harmonics)
+
+    @property
+    def channels(self):
+        return self.layout.channels
+
+    @property
+    def pitch_mm(self):
+        return self.layout.pitch_mm
+
+    def arrays(self):
+        """Return the model as :class:`ModelArrays` for the kernels."""
+        lay = self.layout
+        n_s = len(lay.sensors)
+        if self.residual_map is None:
+            mc = np.zeros((n_s, 3, 0, 0))
+            mo = np.zeros((n_s, 2))
+            step = 1.0
+            shape = np.zeros((n_s, 2), dtype=np.int64)
+        else:
+            rm = self.residual_map
+            mc = np.ascontiguousarray(rm.coef, dtype=np.float64)
+            mo = np.ascontiguousarray(rm.origin_mm, dtype=np.float64)
+            step = float(rm.step_mm)
+            shape = np.tile(np.array(mc.shape[2:], dtype=np.int64), (n_s, 1))
+        return ModelArrays(
+            sensor_xy=np.array([[s.x_mm, s.y_mm] for s in lay.sensors], dtype=np.float64),
+            terms=self.terms,
+            coef=np.ascontiguousarray(self.coef, dtype=np.float64),
+            offset=np.ascontiguousarray(self.offset_v, dtype=np.float64),
+            ch_sensor=np.array(lay.channel_sensor, dtype=np.int64),
+            ch_axis=np.array(lay.channel_axis, dtype=np.int64),
+            k=2.0 * np.pi / lay.pitch_mm,
+            hmax=int(max(self.harmonics)),
+            map_coef=mc,
+            map_origin=mo,
+            map_step=step,
+            map_shape=shape,
+        )
+
+    def predict(self, x_mm, y_mm, theta_rad=0.0):
+        """Return readings (N, C) in V and the Jacobian (N, C, 3) at poses.
+
+        Parameters
+        ----------
+        x_mm, y_mm, theta_rad : array_like, broadcast to shape (N,)
+        """
+        from .kernels import predict_many
+
+        x, y, th = np.broadcast_arrays(np.asarray(x_mm, float), np.asarray(y_mm, float),
+                                       np.asarray(theta_rad, float))
+        poses = np.ascontiguousarray(np.stack([x.ravel(), y.ravel(), th.ravel()], axis=1))
+        n, c = poses.shape[0], len(self.channels)
+        h = np.empty((n, c))
+        jac = np.empty((n, c, 3))
+        outside = np.zeros((n, len(self.layout.sensors)), dtype=np.int64)
+        predict_many(poses, *self.arrays(), h, jac, outside)
+        return h, jac
+
+    def with_gap(self, gap_mm):
+        """Return the model at another air gap: each term decays as exp(-|k_mn| dz) (Laplace)."""
+        if gap_mm is None or float(gap_mm) == self.gap_mm:
+            return self
+        k = 2.0 * np.pi / self.pitch_mm
+        t = self.terms
+        decay = np.exp(-k * np.hypot(t[:, 0], t[:, 2]) * (float(gap_mm) - self.gap_mm))
+        return replace(self, coef=self.coef * decay, gap_mm=float(gap_mm), residual_map=None)
+
+    def with_noise(self, noise_v):
+        """Return the model with another reading noise per channel (scalar or (C,)) in V."""
+        noise = np.broadcast_to(np.asarray(noise_v, float), (len(self.channels),)).copy()
+        if np.any(~np.isfinite(noise)) or np.any(noise <= 0):
+            raise ModelError(f"noise must be positive and finite; got {noise_v}")
+        return replace(self, noise_v=noise)
+
+    # -- JSON -----------------------------------------------------------------
+    def to_dict(self):
+        """Return the model's JSON document (``magpipe.model/1``)."""
+        lay = self.layout
+        sensors = {}
+        for si, s in enumerate(lay.sensors):
+            comps = _world_components(s.axes)
+            sensors[s.id] = {AXES[j]: self.coef[si, j].tolist() for j in comps}
+        doc = {
+            "format": FORMAT,
+            "layout": lay.to_dict(),
+            "basis": self.basis,
+            "harmonics": list(self.harmonics),
+            "gap_mm": self.gap_mm,
+            "terms": self.terms.tolist(),
+            "coefficients_v": sensors,
+            "offset_v": dict(zip(lay.channels, self.offset_v.tolist(), strict=True)),
+            "noise_v": dict(zip(lay.channels, self.noise_v.tolist(), strict=True)),
+            "fit": self.fit_info,
+        }
+        if self.residual_map is not None:
+            rm = self.residual_map
+            doc["residual_map"] = {
+                "step_mm": rm.step_mm,
+                "info": rm.info,
+                "sensors": {
+                    s.id: {
+                        "origin_mm": rm.origin_mm[si].tolist(),
+                        "coef_v": {AXES[j]: rm.coef[si, j].tolist()
+                                   for j in _world_components(s.axes)},
+                    }
+                    for si, s in enumerate(lay.sensors)
+                },
+            }
+        return doc
+
+    def save(self, path):
+        """Write the model JSON atomically to ``path``."""
+        from ..atomic import atomic_path
+
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
+
+    @classmethod
+    def from_dict(cls, doc, path="<model>"):
+        """Build a FieldModel from its JSON document, checking it is consistent."""
+        validate(doc, "model", path)
+        lay = Layout.from_dict(doc["layout"], path=f"{path} layout")
+        basis, harmonics = doc["basis"], tuple(int(h) for h in doc["harmonics"])
+        terms = make_terms(basis, harmonics)
+        if np.asarray(doc["terms"]).tolist() != terms.tolist():
+            raise FormatError("terms do not match basis and harmonics", path=path)
+        n_t = len(terms)
+        coef = np.zeros((len(lay.sensors), 3, n_t))
+        for si, s in enumerate(lay.sensors):
+            entry = doc["coefficients_v"].get(s.id)
+            if entry is None:
+                raise FormatError(f"coefficients_v: no entry for sensor {s.id}", path=path)
+            for j in _world_components(s.axes):
+                vals = entry.get(AXES[j])
+                if vals is None or len(vals) != n_t:
+                    raise FormatError(
+                        f"coefficients_v.{s.id}.{AXES[j]}: expected {n_t} numbers", path=path)
+                coef[si, j] = vals
+        offset = _per_channel(doc, "offset_v", lay, path)
+        noise = _per_channel(doc, "noise_v", lay, path)
+        rmap = None
+        if doc.get("residual_map"):
+            rd = doc["residual_map"]
+            origin = np.zeros((len(lay.sensors), 2))
+            grids = []
+            for si, s in enumerate(lay.sensors):
+                e = rd["sensors"][s.id]
+                origin[si] = e["origin_mm"]
+                g = np.zeros((3,) + np.shape(next(iter(e["coef_v"].values()))))
+                for j in _world_components(s.axes):
+                    g[j] = e["coef_v"][AXES[j]]
+                grids.append(g)
+            if len({g.shape for g in grids}) != 1:
+                raise FormatError("residual_map: sensors' grids differ in shape", path=path)
+            rmap = ResidualMap(float(rd["step_mm"]), origin, np.stack(grids), rd.get("info", {}))
+        return cls(layout=lay, basis=basis, harmonics=harmonics, coef=coef, offset_v=offset,
+                   noise_v=noise, gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
+                   fit_info=doc.get("fit", {}), residual_map=rmap)
+
+
+def _world_components(axes):
+    """World field components a sensor's axes need: x/y channels mix Fx, Fy; z needs Fz."""
+    comps = set()
+    for a in axes:
+        comps |= {0, 1} if a in ("x", "y") else {2}
+    return sorted(comps)
+
+
+def _per_channel(doc, key, lay, path):
+    vals = doc[key]
+    missing = [c for c in lay.channels if c not in vals]
+    if missing:
+        raise FormatError(f"{key}: no value for channel {missing[0]}", path=path)
+    return np.array([float(vals[c]) for c in lay.channels])
+
+
+def load_model(path):
+    """Return the FieldModel in a model JSON file."""
+    if isinstance(path, FieldModel):
+        return path
+    doc = read_json(path, "model")
+    return FieldModel.from_dict(doc, path=str(path))

@@ -1,0 +1,56 @@
+"""Validation of on-disk JSON documents against the shipped JSON Schemas."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+from .errors import FormatError
+
+__all__ = ["load_schema", "validate", "read_json"]
+
+_DIR = Path(__file__).parent / "schemas"
+
+
+@functools.cache
+def load_schema(name):
+    """Return the parsed JSON Schema ``schemas/<name>.schema.json``."""
+    with open(_DIR / f"{name}.schema.json", encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def _where(error):
+    parts = []
+    for p in error.absolute_path:
+        parts.append(f"[{p}]" if isinstance(p, int) else (f".{p}" if parts else str(p)))
+    return "".join(parts) or "top level"
+
+
+def validate(doc, name, path):
+    """Check ``doc`` against schema ``name``; raise FormatError naming ``path`` and the field."""
+    import jsonschema
+
+    validator = jsonschema.Draft202012Validator(load_schema(name))
+    errors = sorted(validator.iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
+    if errors:
+        err = errors[0]
+        raise FormatError(f"{_where(err)}: {err.message}", path=path)
+    return doc
+
+
+def read_json(path, name):
+    """Read a JSON file and validate it against schema ``name``."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+    except FileNotFoundError:
+        raise FormatError("no such file", path=path) from None
+    except UnicodeDecodeError:
+        raise FormatError("not a UTF-8 JSON file", path=path) from None
+    except json.JSONDecodeError as exc:
+        raise FormatError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})",
+                          path=path) from None
+    except IsADirectoryError:
+        raise FormatError("is a folder, expected a JSON file", path=path) from None
+    return validate(doc, name, path)

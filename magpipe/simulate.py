@@ -1,0 +1,208 @@
+"""Simulated Hall logs: a trajectory, a field, sensor imperfections and noise.
+
+The field is either a Fourier model (the seeds' form, or any basis and harmonics)
+or the physical Halbach matrix of :mod:`magpipe.field.halbach`.  Reference columns
+carry the truth.  Everything random comes from one ``np.random.Generator`` seeded
+by ``seed``: the same seed gives the same bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from .errors import InputError
+from .field.basis import basis_matrix
+from .field.model import FieldModel, _world_components, make_terms
+from .io.log import LogWriter
+from .layout import load_layout
+from .trajectories import read_trajectory_file, trajectory_poses
+
+__all__ = ["Imperfections", "SimResult", "simulate", "default_truth_model", "FIELDS"]
+
+FIELDS = ("fourier", "halbach")
+
+
+@dataclass(frozen=True)
+class Imperfections:
+    """Sensor imperfections, each a 1-sigma spread drawn once per sensor or channel.
+
+    noise_v : white reading noise, V rms
+    offset_v : channel offsets, V
+    gain : relative gain error of each channel
+    misalign_rad : in-plane rotation of each sensor's axes
+    position_mm : error of each sensor's position on the platen (x and y)
+    """
+
+    noise_v: float = 1e-3
+    offset_v: float = 0.0
+    gain: float = 0.0
+    misalign_rad: float = 0.0
+    position_mm: float = 0.0
+
+
+@dataclass
+class SimResult:
+    output: str
+    samples: int
+    duration_s: float
+    field: str
+
+    def summary(self):
+        return (f"simulated {self.samples} samples ({self.duration_s:g} s) of the "
+                f"{self.field} field -> {self.output}")
+
+
+def default_truth_model(layout, basis="separable", harmonics=(1, 5), amplitude_v=0.4, seed=0):
+    """A plausible true Fourier field for a layout (Halbach-like, per-sensor variations).
+
+    In-plane components follow Kawato-Kim's eq. (1): ``Fx ~ A sin(kX) + A/h^2 sin(h kX)``
+    plus small cross terms in Y; ``Fy`` the same with X and Y swapped; ``Fz`` follows the
+    patent, ``A cos(kX) + A cos(kY)``.  With ``full``, product terms
+    ``trig(m kX) trig(n kY)`` of amplitude ``0.3 A / (m n)`` join them.
+    """
+    rng = np.random.default_rng(seed)
+    terms = make_terms(basis, harmonics)
+    coef = np.zeros((len(layout.sensors), 3, len(terms)))
+    for si, s in enumerate(layout.sensors):
+        for j in _world_components(s.axes):
+            for t, (m, sx, n, sy) in enumerate(terms):
+                h = max(m, n)
+                a = amplitude_v / h**2
+                if j == 0:  # Fx: sin in X, cross terms in Y
+                    v = a if (n == 0 and sx == 1) else (0.03 * a if (m == 0 and sy == 1) else 0)
+                elif j == 1:
+                    v = a if (m == 0 and sy == 1) else (0.03 * a if (n == 0 and sx == 1) else 0)
+                else:
+                    v = a if ((n == 0 and sx == 0) or (m == 0 and sy == 0)) else 0
+                if m and n:
+                    v = 0.3 * amplitude_v / (m * n) * (1 if (sx + sy + j) % 2 else 0.5)
+                coef[si, j, t] = v * (1 + 0.05 * rng.standard_normal()) if v else 0.0
+    return FieldModel(layout=layout, basis=basis, harmonics=tuple(sorted(harmonics)), coef=coef,
+                      offset_v=np.zeros(len(layout.channels)),
+                      noise_v=np.full(len(layout.channels), 1e-3), gap_mm=layout.gap_mm)
+
+
+class _FourierSource:
+    def __init__(self, model):
+        self.model = model
+        self.terms = model.terms
+        self.k = 2 * np.pi / model.pitch_mm
+
+    def world_field_v(self, si, px, py):
+        return basis_matrix(self.terms, self.k, px, py) @ self.model.coef[si].T
+
+
+class _HalbachSource:
+    def __init__(self, field, layout):
+        self.field = field
+        self.sens = [s.sensitivity_v_per_t for s in layout.sensors]
+
+    def world_field_v(self, si, px, py):
+        return self.field.field_t(px, py) * self.sens[si]
+
+
+def _draw(rng, layout, imp):
+    """Draw the run's imperfections once; returns a dict of arrays."""
+    n_s, n_c = len(layout.sensors), len(layout.channels)
+    return {
+        "position_mm": rng.standard_normal((n_s, 2)) * imp.position_mm,
+        "misalign_rad": rng.standard_normal(n_s) * imp.misalign_rad,
+        "gain": 1.0 + rng.standard_normal(n_c) * imp.gain,
+        "offset_v": rng.standard_normal(n_c) * imp.offset_v,
+    }
+
+
+def _readings(source, layout, poses, drawn):
+    """Noise-free readings (N, C) in V at true poses (N, 3)."""
+    out = np.empty((len(poses), len(layout.channels)))
+    c0, s0 = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    col = 0
+    for si, s in enumerate(layout.sensors):
+        dx = s.x_mm + drawn["position_mm"][si, 0]
+        dy = s.y_mm + drawn["position_mm"][si, 1]
+        px = poses[:, 0] + c0 * dx - s0 * dy
+        py = poses[:, 1] + s0 * dx + c0 * dy
+        f = source.world_field_v(si, px, py)
+        th = poses[:, 2] + drawn["misalign_rad"][si]
+        c, sn = np.cos(th), np.sin(th)
+        for a in s.axes:
+            if a == "x":
+                out[:, col] = c * f[:, 0] + sn * f[:, 1]
+            elif a == "y":
+                out[:, col] = -sn * f[:, 0] + c * f[:, 1]
+            else:
+                out[:, col] = f[:, 2]
+            col += 1
+    return out * drawn["gain"] + drawn["offset_v"]
+
+
+def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=10.0, seed=1,
+             field="fourier", basis="separable", harmonics=(1, 5), amplitude_v=0.4,
+             imperfections=None, halbach=None, truth_model=None, batch_samples=500_000):
+    """Simulate a Hall log and write it to ``output``; return a :class:`SimResult`.
+
+    Parameters
+    ----------
+    layout : Layout, path or built-in name
+    trajectory : a profile name (see ``magpipe.trajectories.TRAJECTORIES``) or a CSV/Parquet
+        file of ``t_s, x_mm, y_mm[, theta_rad]`` (then rate and duration come from the file)
+    rate_hz, duration_s : sampling rate (Hz) and length (s) of a named profile
+    seed : int, seeds every random draw
+    field : ``fourier`` or ``halbach``
+    basis, harmonics, amplitude_v : the true Fourier field (``field="fourier"``)
+    imperfections : Imperfections
+    halbach : magpipe.field.halbach.HalbachConfig for ``field="halbach"``
+    truth_model : FieldModel, overrides the default Fourier truth
+    """
+    layout = load_layout(layout)
+    imp = imperfections or Imperfections()
+    if field not in FIELDS:
+        raise InputError(f"field must be one of {', '.join(FIELDS)}; got {field!r}")
+    if rate_hz <= 0 or duration_s <= 0:
+        raise InputError(f"rate and duration must be positive; got {rate_hz} Hz, {duration_s} s")
+    rng = np.random.default_rng(seed)
+    drawn = _draw(rng, layout, imp)
+    meta = {"simulation": {"field": field, "seed": seed, "imperfections": asdict(imp),
+                           "drawn": {k: np.asarray(v).tolist() for k, v in drawn.items()}}}
+    if field == "fourier":
+        truth = truth_model or default_truth_model(layout, basis, harmonics, amplitude_v, seed)
+        truth = replace(truth, noise_v=np.full(len(layout.channels), max(imp.noise_v, 1e-9)))
+        source = _FourierSource(truth)
+        meta["simulation"]["truth_model"] = truth.to_dict()
+    else:
+        from .field.halbach import HalbachConfig, HalbachField
+
+        cfg = halbach or HalbachConfig(gap_mm=layout.gap_mm)
+        source = _HalbachSource(HalbachField(cfg), layout)
+        meta["simulation"]["halbach"] = asdict(cfg)
+    if str(trajectory) in _profile_names():
+        n = int(round(duration_s * rate_hz))
+        t_all = None
+        meta["simulation"].update(trajectory=str(trajectory), rate_hz=rate_hz,
+                                  duration_s=duration_s)
+    else:
+        t_all, poses_all = read_trajectory_file(trajectory)
+        n = len(t_all)
+        duration_s = float(t_all[-1] - t_all[0]) if n > 1 else 0.0
+        meta["simulation"].update(trajectory=str(trajectory))
+    with LogWriter(output, layout, meta) as w:
+        for i0 in range(0, n, batch_samples):
+            i1 = min(n, i0 + batch_samples)
+            if t_all is None:
+                t = np.arange(i0, i1) / rate_hz
+                poses = trajectory_poses(str(trajectory), t, duration_s, layout.pitch_mm, rate_hz)
+            else:
+                t, poses = t_all[i0:i1], poses_all[i0:i1]
+            v = _readings(source, layout, poses, drawn)
+            v += rng.standard_normal(v.shape) * imp.noise_v
+            w.write_batch(t, v, {"x_mm": poses[:, 0], "y_mm": poses[:, 1],
+                                 "theta_rad": poses[:, 2]})
+    return SimResult(str(output), n, duration_s, field)
+
+
+def _profile_names():
+    from .trajectories import TRAJECTORIES
+
+    return set(TRAJECTORIES)
