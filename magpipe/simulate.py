@@ -140,7 +140,8 @@ def _readings(source, layout, poses, drawn):
 
 def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=10.0, seed=1,
              field="fourier", basis="separable", harmonics=(1, 5), amplitude_v=0.4,
-             imperfections=None, halbach=None, truth_model=None, batch_samples=500_000):
+             imperfections=None, halbach=None, truth_model=None, field_seed=0,
+             batch_samples=500_000):
     """Simulate a Hall log and write it to ``output``; return a :class:`SimResult`.
 
     Parameters
@@ -149,7 +150,9 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
     trajectory : a profile name (see ``magpipe.trajectories.TRAJECTORIES``) or a CSV/Parquet
         file of ``t_s, x_mm, y_mm[, theta_rad]`` (then rate and duration come from the file)
     rate_hz, duration_s : sampling rate (Hz) and length (s) of a named profile
-    seed : int, seeds every random draw
+    seed : int, seeds the run's random draws (noise, sensor imperfections)
+    field_seed : int, seeds the true Fourier field's per-sensor variations (the same array
+        across runs unless changed)
     field : ``fourier`` or ``halbach``
     basis, harmonics, amplitude_v : the true Fourier field (``field="fourier"``)
     imperfections : Imperfections
@@ -167,7 +170,7 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
     meta = {"simulation": {"field": field, "seed": seed, "imperfections": asdict(imp),
                            "drawn": {k: np.asarray(v).tolist() for k, v in drawn.items()}}}
     if field == "fourier":
-        truth = truth_model or default_truth_model(layout, basis, harmonics, amplitude_v, seed)
+        truth = truth_model or default_truth_model(layout, basis, harmonics, amplitude_v, field_seed)
         truth = replace(truth, noise_v=np.full(len(layout.channels), max(imp.noise_v, 1e-9)))
         source = _FourierSource(truth)
         meta["simulation"]["truth_model"] = truth.to_dict()

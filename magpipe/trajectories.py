@@ -1,7 +1,8 @@
 """Platen trajectories for the simulator: named motion profiles and trajectory files.
 
 Each profile maps sample times (s) to poses: x_mm, y_mm, theta_rad.  The extents are
-in pitches so a profile covers the same phases on any array.
+in pitches so a profile covers the same phases on any array; every profile starts
+within a quarter pitch of the origin (the mechanical zero), as a logged run would.
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ def zigzag(t, duration, pitch, rate):
     u = t / duration * n_legs
     leg = np.floor(u)
     frac = u - leg
-    x = 2 * pitch * np.where(leg % 2 == 0, frac, 1 - frac) - pitch
-    y = 2 * pitch * (u / n_legs) - pitch
+    x = 2 * pitch * np.where(leg % 2 == 0, frac, 1 - frac)
+    y = 2 * pitch * (u / n_legs)
     return x, y, np.zeros_like(t)
 
 
@@ -62,7 +63,7 @@ def rotation(t, duration, pitch, rate):
     """Rotation sweeps +-16 deg (Kawato-Kim's range) while the platen wanders in x, y."""
     u = t / duration
     th = np.deg2rad(16.0) * np.sin(2 * np.pi * u)
-    return 0.3 * pitch * np.sin(2 * np.pi * 3 * u), 0.3 * pitch * np.cos(2 * np.pi * 2 * u), th
+    return 0.3 * pitch * np.sin(2 * np.pi * 3 * u), 0.2 * pitch * np.sin(2 * np.pi * 2 * u), th
 
 
 def raster(t, duration, pitch, rate):
@@ -73,15 +74,15 @@ def raster(t, duration, pitch, rate):
     line = np.floor(u)
     frac = u - line
     span = 2 * pitch
-    x = span * np.where(line % 2 == 0, frac, 1 - frac) - pitch
-    y = span * (line + frac) / n_lines - pitch
+    x = span * np.where(line % 2 == 0, frac, 1 - frac)
+    y = span * (line + frac) / n_lines
     th = np.deg2rad(5.0) * np.sin(2 * np.pi * 3.5 * t / duration)
     return x, y, th
 
 
 def standstill(t, duration, pitch, rate):
-    """The platen at rest at (0.2, 0.3) pitch."""
-    return np.full_like(t, 0.2 * pitch), np.full_like(t, 0.3 * pitch), np.zeros_like(t)
+    """The platen at rest at (0.2, 0.15) pitch."""
+    return np.full_like(t, 0.2 * pitch), np.full_like(t, 0.15 * pitch), np.zeros_like(t)
 
 
 TRAJECTORIES = {f.__name__: f for f in (zigzag, steps, circle, fast, rotation, raster, standstill)}

@@ -19,6 +19,7 @@ from ..errors import FormatError
 __all__ = ["TableWriter", "write_table", "open_table", "read_meta", "read_columns"]
 
 META_KEY = b"magpipe"
+FOOTER_KEY = b"magpipe.footer"
 
 
 def _schema(columns, meta):
@@ -51,6 +52,7 @@ class TableWriter:
         self._writer = None
         self._ctx = None
         self.rows = 0
+        self.footer = {}  # metadata known only at the end (stats), merged on read
 
     def __enter__(self):
         self._ctx = atomic_path(self.path, suffix=".parquet")
@@ -80,6 +82,8 @@ class TableWriter:
             if exc_type is None and self._writer is None:
                 raise FormatError("nothing to write: no rows", path=self.path)
             if self._writer is not None:
+                if self.footer and exc_type is None:
+                    self._writer.add_key_value_metadata({FOOTER_KEY: json.dumps(self.footer)})
                 self._writer.close()
         except BaseException:
             self._ctx.__exit__(*sys.exc_info())
@@ -87,12 +91,8 @@ class TableWriter:
         return self._ctx.__exit__(exc_type, exc, tb)
 
 
-def write_table(path, columns, meta, footer_meta=None):
-    """Write columns (dict of 1-D arrays) with metadata ``meta`` to Parquet atomically.
-
-    ``footer_meta`` is merged into ``meta`` (for figures only known after the run).
-    """
-    meta = {**meta, **(footer_meta or {})}
+def write_table(path, columns, meta):
+    """Write columns (dict of 1-D arrays) with metadata ``meta`` to Parquet atomically."""
     with TableWriter(path, meta) as w:
         w.write(columns)
 
@@ -118,6 +118,12 @@ def open_table(path, expected_format=None):
     if raw is not None:
         try:
             meta = json.loads(raw)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise FormatError("damaged magpipe metadata in the Parquet footer", path=path) from None
+    raw_footer = (pf.metadata.metadata or {}).get(FOOTER_KEY)
+    if raw_footer is not None:
+        try:
+            meta.update(json.loads(raw_footer))
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise FormatError("damaged magpipe metadata in the Parquet footer", path=path) from None
     if expected_format is not None:

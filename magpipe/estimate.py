@@ -1,0 +1,265 @@
+"""estimate: from a log and a fitted model to the platen's trajectory.
+
+Streams the log through the chosen solver in batches (memory stays bounded),
+counts the pitches crossed and writes the trajectory format
+(``magpipe.trajectory/1``): ``t_s, x_mm, y_mm, theta_rad, periods_x, periods_y,
+residual_rms_v, iterations, std_x_mm, std_y_mm, std_theta_rad, valid, flags, nis``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import InputError, ModelError
+from .field.model import load_model
+from .io.log import Log, iter_log
+from .solvers import common as C
+from .solvers.base import SolverSettings, get_solver
+
+__all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT",
+           "check_model_fits_log"]
+
+TRAJ_FORMAT = "magpipe.trajectory/1"
+TRAJ_COLUMNS = ("t_s", "x_mm", "y_mm", "theta_rad", "periods_x", "periods_y", "residual_rms_v",
+                "iterations", "std_x_mm", "std_y_mm", "std_theta_rad", "valid", "flags", "nis")
+
+
+@dataclass
+class Trajectory:
+    """An estimated trajectory in memory: ``columns`` (name -> (N,) array) and ``meta``."""
+
+    columns: dict
+    meta: dict = field(default_factory=dict)
+
+    def __getitem__(self, name):
+        return self.columns[name]
+
+    def __len__(self):
+        return len(self.columns["t_s"])
+
+
+@dataclass
+class EstimateResult:
+    """What an estimate run did: counts, events and throughput."""
+
+    output: str | None
+    solver: str
+    samples: int
+    valid: int
+    elapsed_s: float
+    events: dict
+    rejected: dict
+    trajectory: Trajectory | None = None
+
+    @property
+    def samples_per_s(self):
+        return self.samples / self.elapsed_s if self.elapsed_s > 0 else float("inf")
+
+    def summary(self):
+        ev = ", ".join(f"{k} {v}" for k, v in self.events.items() if v)
+        rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v)
+        lines = [f"{self.solver}: {self.samples} samples, {self.valid} valid, "
+                 f"{self.elapsed_s:.2f} s ({self.samples_per_s:,.0f} samples/s)"
+                 + (f" -> {self.output}" if self.output else "")]
+        if ev:
+            lines.append(f"events: {ev}")
+        if rej:
+            lines.append(f"rejected readings: {rej}")
+        return "\n".join(lines)
+
+
+EVENT_NAMES = ("reacquired", "ambiguous", "lost_lock", "predicted", "outside_map", "invalid")
+
+
+def check_model_fits_log(model, layout, log_path="<log>", model_path="<model>"):
+    """Raise ModelError when a model was fitted for another layout than the log's."""
+    ml = model.layout
+    if tuple(ml.channels) != tuple(layout.channels):
+        missing = [c for c in ml.channels if c not in layout.channels]
+        extra = [c for c in layout.channels if c not in ml.channels]
+        what = (f"channel {missing[0]} is not in the log" if missing else
+                f"the log has channel {extra[0]} the model does not know" if extra else
+                "the channels are in another order")
+        raise ModelError(f"model {model_path} was fitted for layout {ml.name} "
+                         f"({', '.join(ml.channels)}); log {log_path} has layout {layout.name} "
+                         f"({', '.join(layout.channels)}): {what}", path=model_path)
+    for a, b in zip(ml.sensors, layout.sensors, strict=True):
+        if abs(a.x_mm - b.x_mm) > 1e-6 or abs(a.y_mm - b.y_mm) > 1e-6:
+            raise ModelError(f"sensor {a.id} sits at ({b.x_mm}, {b.y_mm}) mm in log {log_path} "
+                             f"but at ({a.x_mm}, {a.y_mm}) mm in the model's layout",
+                             path=model_path)
+    if abs(ml.pitch_mm - layout.pitch_mm) > 1e-9:
+        raise ModelError(f"pitch {layout.pitch_mm} mm in the log, {ml.pitch_mm} mm in the model",
+                         path=model_path)
+
+
+def _prepare(model, solver_name, settings, noise_v, gap_mm):
+    settings = settings or SolverSettings()
+    solver = get_solver(solver_name)
+    solver.check(model, settings)
+    if gap_mm is not None:
+        model = model.with_gap(gap_mm)
+    if noise_v is not None:
+        model = model.with_noise(noise_v)
+    st = settings.as_array(model.layout)
+    if settings.max_iter == SolverSettings.max_iter and solver_name == "glsdc":
+        st[C.S_MAX_ITER] = 200  # alpha = 0.2 needs tens of iterations from a cold start
+    inv_var = 1.0 / np.asarray(model.noise_v, float) ** 2
+    return model, solver, settings, st, inv_var
+
+
+def _columns(t, out, pitch, zero_x, zero_y, amp):
+    valid = out[:, C.O_VALID] > 0.5
+    x, y = out[:, C.O_X], out[:, C.O_Y]
+    with np.errstate(invalid="ignore"):
+        px = np.floor((x - zero_x) / pitch)
+        py = np.floor((y - zero_y) / pitch)
+    cols = {
+        "t_s": t,
+        "x_mm": x,
+        "y_mm": y,
+        "theta_rad": out[:, C.O_TH],
+        "periods_x": np.where(np.isfinite(px), px, -(2**62)).astype(np.int64),
+        "periods_y": np.where(np.isfinite(py), py, -(2**62)).astype(np.int64),
+        "residual_rms_v": out[:, C.O_RES],
+        "iterations": out[:, C.O_ITER].astype(np.int64),
+        "std_x_mm": out[:, C.O_SX],
+        "std_y_mm": out[:, C.O_SY],
+        "std_theta_rad": out[:, C.O_STH],
+        "valid": valid & np.isfinite(x) & np.isfinite(y),
+        "flags": out[:, C.O_FLAGS].astype(np.int64),
+        "nis": out[:, C.O_NIS],
+    }
+    if amp:
+        cols["amp_a"] = out[:, C.O_AMP_A]
+        cols["amp_b"] = out[:, C.O_AMP_B]
+    return cols
+
+
+def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total,
+         caltable=None):
+    model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
+    arrays = model.arrays()
+    lay = model.layout
+    carry = solver.init_carry(model, settings)
+    rejected = np.zeros(len(lay.channels), dtype=np.int64)
+    events = np.zeros(C.N_EVENTS, dtype=np.int64)
+    n = n_valid = 0
+    t0 = time.perf_counter()
+    for lg in batches:
+        readings = np.ascontiguousarray(lg.readings_v, dtype=np.float64)
+        t = np.ascontiguousarray(lg.t_s, dtype=np.float64)
+        out = np.empty((len(t), C.N_OUT))
+        carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
+        cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm,
+                        settings.estimate_amplitude)
+        if caltable is not None:
+            cols = caltable.apply_columns(cols)
+        n += len(t)
+        n_valid += int(cols["valid"].sum())
+        sink(cols)
+        if progress is not None:
+            progress(len(t), total)
+    elapsed = time.perf_counter() - t0
+    info = {
+        "solver": solver_name,
+        "settings": settings.to_dict(),
+        "model": {"basis": model.basis, "harmonics": list(model.harmonics),
+                  "gap_mm": model.gap_mm, "source": model.fit_info.get("source"),
+                  "fingerprint": model_fingerprint(model),
+                  "residual_map": model.residual_map is not None},
+        "noise_v": dict(zip(lay.channels, map(float, model.noise_v), strict=True)),
+        "layout": lay.to_dict(),
+    }
+    stats = {
+        "samples": n,
+        "valid": n_valid,
+        "elapsed_s": elapsed,
+        "samples_per_s": n / elapsed if elapsed > 0 else None,
+        "events": dict(zip(EVENT_NAMES, map(int, events), strict=True)),
+        "rejected": dict(zip(lay.channels, map(int, rejected), strict=True)),
+    }
+    return info, stats
+
+
+def model_fingerprint(model):
+    """A short hash of a model's coefficients, to tell models apart in metadata."""
+    import hashlib
+    import json
+
+    doc = model.to_dict()
+    doc.pop("fit", None)
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def _log_batches(log, batch_rows):
+    for i in range(0, len(log), batch_rows):
+        yield log.slice(slice(i, i + batch_rows))
+
+
+def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None,
+                 batch_rows=1_000_000):
+    """Estimate the trajectory of an in-memory :class:`Log`; return a :class:`Trajectory`.
+
+    Parameters
+    ----------
+    log : Log
+    model : FieldModel or path to a model JSON
+    solver : ``nls``, ``glsdc``, ``ekf`` or ``ukf``
+    settings : SolverSettings
+    noise_v : reading noise per channel (V rms), default the model's fit residual
+    gap_mm : air gap to evaluate the model at (default: the gap it was fitted at)
+    """
+    model = load_model(model)
+    check_model_fits_log(model, log.layout)
+    parts = []
+    info, stats = _run(_log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm,
+                       parts.append, None, len(log))
+    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    return Trajectory(cols, {"format": TRAJ_FORMAT, **info, "stats": stats})
+
+
+def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise_v=None,
+             gap_mm=None, caltable=None, progress=None, batch_rows=1_000_000):
+    """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
+
+    ``caltable`` (path) applies a calibration table to the estimate (see
+    :func:`magpipe.calibrate.apply_cal`).  ``progress(n_done, n_total)`` is called per batch.
+    Returns an :class:`EstimateResult`.
+    """
+    import pyarrow.parquet as pq
+
+    from .atomic import check_not_input
+    from .io.table import TableWriter
+
+    check_not_input(output, [log_path, model_path, caltable])
+    model = load_model(model_path)
+    batches = iter_log(log_path, batch_rows)
+    first = next(batches, None)
+    if first is None:
+        raise InputError("the log has no samples", path=log_path)
+    check_model_fits_log(model, first.layout, log_path, model_path)
+    total = pq.ParquetFile(str(log_path)).metadata.num_rows
+    cal = None
+    if caltable is not None:
+        from .calibrate import load_caltable
+
+        cal = load_caltable(caltable)
+        cal.check_compatible(model, caltable)
+
+    def all_batches():
+        yield first
+        yield from batches
+
+    writer = TableWriter(output, {"format": TRAJ_FORMAT, "log": str(log_path),
+                                  "model_path": str(model_path)})
+    with writer:
+        info, stats = _run(all_batches(), model, solver, settings, noise_v, gap_mm,
+                           writer.write, progress, total, cal)
+        writer.footer = {**info, "stats": stats,
+                         "caltable": None if cal is None else cal.describe(caltable)}
+    return EstimateResult(str(output), solver, stats["samples"], stats["valid"],
+                          stats["elapsed_s"], stats["events"], stats["rejected"])

@@ -1,0 +1,287 @@
+"""Numba pieces every solver shares: weighted cost, Gauss-Newton refinement, global acquisition.
+
+Settings reach the kernels as one float64 array indexed by the ``S_*`` constants;
+per-sample outputs go into one (N, K) array indexed by the ``O_*`` constants.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..field.kernels import predict
+
+# settings indices
+S_DOF = 0
+S_THETA_FIXED = 1
+S_MAX_ITER = 2
+S_TOL_MM = 3
+S_ALPHA = 4
+S_RES_GATE = 5
+S_MAX_STEP_MM = 6
+S_START_X = 7
+S_START_Y = 8
+S_THETA_RANGE = 9
+S_ACQ_GRID = 10
+S_ACCEL_STD = 11
+S_UKF_ALPHA = 12
+S_UKF_BETA = 13
+S_UKF_KAPPA = 14
+S_OUTLIER_GATE = 15
+S_HUBER = 16
+S_MIN_CHANNELS = 17
+S_EST_AMP = 18
+S_PITCH = 19
+S_TOL_J = 20
+S_LOST_SAMPLES = 21
+S_ANG_ACCEL_STD = 22
+S_AMP_STD = 23
+N_SETTINGS = 24
+
+# output columns
+O_X = 0
+O_Y = 1
+O_TH = 2
+O_SX = 3
+O_SY = 4
+O_STH = 5
+O_RES = 6
+O_ITER = 7
+O_VALID = 8
+O_FLAGS = 9
+O_NIS = 10
+O_AMP_A = 11
+O_AMP_B = 12
+N_OUT = 13
+
+# flags (bitmask in O_FLAGS)
+F_ACQUIRED = 1  # solved by global acquisition (start, or after a failed check)
+F_AMBIGUOUS = 2  # another distinct pose fits the readings as well within the noise
+F_PREDICTED = 4  # too few channels: pose propagated, not measured
+F_OUTSIDE_MAP = 8  # a sensor lay outside its residual map
+F_PERIOD_UNCERTAIN = 16  # the period count across a gap may be off
+F_REJECTED = 32  # a channel's reading was rejected as an outlier
+
+# event counters (int64 array)
+E_REACQUIRED = 0
+E_AMBIGUOUS = 1
+E_LOST = 2
+E_PREDICTED = 3
+E_OUTSIDE = 4
+E_INVALID = 5
+N_EVENTS = 6
+
+
+@njit(cache=True)
+def weighted_cost(v, h, inv_var, use):
+    """Sum of w r^2 over used channels, and the count of channels used."""
+    j = 0.0
+    n = 0
+    for c in range(v.shape[0]):
+        if use[c]:
+            r = v[c] - h[c]
+            j += inv_var[c] * r * r
+            n += 1
+    return j, n
+
+
+@njit(cache=True)
+def normal_equations(v, h, jac, inv_var, use, n_dof, huber):
+    """Weighted normal equations at the current pose: (cost, J^T W J (3, 3), J^T W r (3,)).
+
+    With ``huber`` > 0, channels whose normalized residual exceeds it are down-weighted
+    (iteratively reweighted least squares with Huber's weights); the cost stays unweighted.
+    """
+    a = np.zeros((3, 3))
+    g = np.zeros(3)
+    cost = 0.0
+    for c in range(v.shape[0]):
+        if not use[c]:
+            continue
+        r = v[c] - h[c]
+        w = inv_var[c]
+        cost += w * r * r
+        if huber > 0.0:
+            z = abs(r) * np.sqrt(w)
+            if z > huber:
+                w = w * huber / z
+        for i in range(n_dof):
+            wi = w * jac[c, i]
+            g[i] += wi * r
+            for k in range(n_dof):
+                a[i, k] += wi * jac[c, k]
+    return cost, a, g
+
+
+@njit(cache=True)
+def solve_sym(a, b, n, out):
+    """Solve the n x n symmetric positive system a out = b by Cholesky; False if singular."""
+    l = np.zeros((3, 3))
+    for i in range(n):
+        for j in range(i + 1):
+            s = a[i, j]
+            for k in range(j):
+                s -= l[i, k] * l[j, k]
+            if i == j:
+                if s <= 1e-300 * (1.0 + abs(a[i, i])) or not np.isfinite(s):
+                    return False
+                l[i, i] = np.sqrt(s)
+            else:
+                l[i, j] = s / l[j, j]
+    y = np.zeros(3)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= l[i, k] * y[k]
+        y[i] = s / l[i, i]
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= l[k, i] * out[k]
+        out[i] = s / l[i, i]
+    return True
+
+
+@njit(cache=True)
+def inverse_diag(a, n, out):
+    """Diagonal of the inverse of the symmetric n x n matrix a (0 where singular)."""
+    e = np.zeros(3)
+    col = np.zeros(3)
+    for i in range(n):
+        e[:] = 0.0
+        e[i] = 1.0
+        if solve_sym(a, e, n, col):
+            out[i] = col[i]
+        else:
+            out[i] = np.inf
+
+
+@njit(cache=True)
+def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside):
+    """Refine ``pose`` in place by Levenberg-Marquardt-damped Gauss-Newton.
+
+    Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
+    returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
+    """
+    step = np.zeros(3)
+    trial = np.zeros(3)
+    lam = 0.0
+    predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+            m[11], h, jac, outside)
+    cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+    it = 0
+    converged = False
+    while it < max_iter:
+        it += 1
+        if lam > 0.0:
+            for i in range(n_dof):
+                a[i, i] *= 1.0 + lam
+        if not solve_sym(a, g, n_dof, step):
+            break
+        smax = 0.0
+        for i in range(3):
+            trial[i] = pose[i]
+        for i in range(n_dof):
+            trial[i] += step[i]
+            s = abs(step[i]) * (100.0 if i == 2 else 1.0)  # 1 mrad ~ 0.1 mm at 100 mm
+            if s > smax:
+                smax = s
+        predict(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                m[11], h, jac, outside)
+        c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+        if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):
+            for i in range(3):
+                pose[i] = trial[i]
+            cost, a, g = c1, a1, g1
+            lam = 0.0 if lam < 1e-3 else lam * 0.1
+            if smax < tol_mm:
+                converged = True
+                break
+        else:
+            lam = 1e-2 if lam == 0.0 else lam * 10.0
+            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside)
+            cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+            if lam > 1e8 or smax < tol_mm:
+                converged = smax < tol_mm
+                break
+    return cost, it, converged
+
+
+@njit(cache=True)
+def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
+            grid_n, pitch, huber, m, h, jac, outside, best_pose):
+    """Global search over one pitch (and theta): coarse grid, then Gauss-Newton from the best.
+
+    The pose found is shifted by whole pitches to lie nearest (center_x, center_y).
+    Returns (cost, ambiguous): ambiguous when a distinct pose (farther than pitch/20)
+    fits within a cost difference of 4 (2 sigma in chi-square units).
+    """
+    n_th = 1 if n_dof == 2 else max(3, int(2.0 * theta_range / np.deg2rad(4.0)) + 1)
+    n_keep = 6
+    keep_cost = np.full(n_keep, np.inf)
+    keep_pose = np.zeros((n_keep, 3))
+    pose = np.zeros(3)
+    for it in range(n_th):
+        th = theta_fixed if n_th == 1 else -theta_range + 2.0 * theta_range * it / (n_th - 1)
+        for ix in range(grid_n):
+            for iy in range(grid_n):
+                pose[0] = center_x + pitch * (ix / grid_n - 0.5)
+                pose[1] = center_y + pitch * (iy / grid_n - 0.5)
+                pose[2] = th
+                predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
+                        m[10], m[11], h, jac, outside)
+                c, _ = weighted_cost(v, h, inv_var, use)
+                worst = 0
+                for q in range(1, n_keep):
+                    if keep_cost[q] > keep_cost[worst]:
+                        worst = q
+                if c < keep_cost[worst]:
+                    keep_cost[worst] = c
+                    keep_pose[worst, 0] = pose[0]
+                    keep_pose[worst, 1] = pose[1]
+                    keep_pose[worst, 2] = pose[2]
+    ref_cost = np.full(n_keep, np.inf)
+    ref_pose = np.zeros((n_keep, 3))
+    for q in range(n_keep):
+        if not np.isfinite(keep_cost[q]):
+            continue
+        for i in range(3):
+            pose[i] = keep_pose[q, i]
+        c, _, _ = gauss_newton(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac, outside)
+        # fold into the pitch nearest the centre
+        pose[0] -= pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
+        pose[1] -= pitch * np.floor((pose[1] - center_y) / pitch + 0.5)
+        ref_cost[q] = c
+        for i in range(3):
+            ref_pose[q, i] = pose[i]
+    b = 0
+    for q in range(1, n_keep):
+        if ref_cost[q] < ref_cost[b]:
+            b = q
+    for i in range(3):
+        best_pose[i] = ref_pose[b, i]
+    ambiguous = False
+    for q in range(n_keep):
+        if q == b or not np.isfinite(ref_cost[q]):
+            continue
+        dx = ref_pose[q, 0] - ref_pose[b, 0]
+        dy = ref_pose[q, 1] - ref_pose[b, 1]
+        dx -= pitch * np.floor(dx / pitch + 0.5)
+        dy -= pitch * np.floor(dy / pitch + 0.5)
+        dth = abs(ref_pose[q, 2] - ref_pose[b, 2]) * 100.0
+        if (np.hypot(dx, dy) > pitch / 20.0 or dth > pitch / 20.0) and \
+                ref_cost[q] - ref_cost[b] < 4.0:
+            ambiguous = True
+    return ref_cost[b], ambiguous
+
+
+@njit(cache=True)
+def select_channels(v, use):
+    """Mark finite readings as usable; return their count."""
+    n = 0
+    for c in range(v.shape[0]):
+        use[c] = np.isfinite(v[c])
+        if use[c]:
+            n += 1
+    return n

@@ -1,0 +1,18 @@
+"""glsdc: Kawato-Kim's modified GLSDC, x <- x + alpha (H^T W H)^-1 H^T W dy, per sample."""
+
+from __future__ import annotations
+
+from .base import Solver
+from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_track
+
+
+class GLSDC(Solver):
+    name = "glsdc"
+    description = "Gaussian least-squares differential correction with scale alpha (Kawato-Kim)"
+    carry_size = CARRY_SIZE
+
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
+                  events):
+        ls_track(MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out,
+                 rejected, events)
+        return carry

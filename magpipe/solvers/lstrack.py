@@ -1,0 +1,238 @@
+"""Per-sample least-squares tracking shared by nls and glsdc.
+
+Each sample is solved on its own, warm-started from a constant-velocity
+extrapolation of the previous poses; the pose is tracked continuously, so whole
+pitches crossed are counted.  A sample whose weighted residual is too large for
+the noise, or whose step exceeds what the motion allows, is solved again by
+global acquisition (a warm start can slide into a local minimum millimetres away).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..field.kernels import predict
+from . import common as C
+from .common import (
+    acquire,
+    gauss_newton,
+    inverse_diag,
+    normal_equations,
+    select_channels,
+    solve_sym,
+    weighted_cost,
+)
+
+MODE_GN = 0
+MODE_GLSDC = 1
+
+# carry layout
+K_LOCK = 0
+K_X = 1  # last pose (3)
+K_PX = 4  # pose before it (3)
+K_NPREV = 7  # how many previous poses are valid (0, 1, 2)
+K_T = 8  # time of the last pose
+K_TP = 9  # time of the one before
+K_GAP = 10  # samples since the last valid pose
+CARRY_SIZE = 11
+
+
+@njit(cache=True)
+def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac,
+                 outside):
+    """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
+    step = np.zeros(3)
+    predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11],
+            h, jac, outside)
+    cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+    it = 0
+    converged = False
+    trial = np.zeros(3)
+    while it < max_iter:
+        it += 1
+        if not solve_sym(a, g, n_dof, step):
+            break
+        for i in range(3):
+            trial[i] = pose[i]
+        for i in range(n_dof):
+            trial[i] += alpha * step[i]
+        predict(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                m[11], h, jac, outside)
+        c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+        if c1 > cost:  # J stopped decreasing: keep the previous pose
+            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside)
+            converged = True
+            break
+        done = cost - c1 < tol_j
+        for i in range(3):
+            pose[i] = trial[i]
+        cost, a, g = c1, a1, g1
+        if done:
+            converged = True
+            break
+    return cost, it, converged
+
+
+@njit(cache=True)
+def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside):
+    if mode == MODE_GN:
+        return gauss_newton(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_TOL_MM],
+                            st[C.S_HUBER], m, h, jac, outside)
+    return glsdc_refine(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_ALPHA],
+                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside)
+
+
+@njit(cache=True)
+def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
+    """Track a batch of samples; fills ``out`` and updates ``carry`` in place."""
+    n, n_ch = readings.shape
+    n_dof = int(st[C.S_DOF])
+    pitch = st[C.S_PITCH]
+    gate = st[C.S_RES_GATE]
+    outlier_gate = st[C.S_OUTLIER_GATE]
+    min_ch = int(st[C.S_MIN_CHANNELS])
+    use = np.zeros(n_ch, dtype=np.bool_)
+    h = np.zeros(n_ch)
+    jac = np.zeros((n_ch, 3))
+    outside = np.zeros(m[0].shape[0], dtype=np.int64)
+    pose = np.zeros(3)
+    pred = np.zeros(3)
+    alt = np.zeros(3)
+    diag = np.zeros(3)
+    for i in range(n):
+        v = readings[i]
+        flags = 0
+        n_use = select_channels(v, use)
+        for q in range(C.N_OUT):
+            out[i, q] = np.nan
+        out[i, C.O_ITER] = 0
+        if n_use < min_ch:
+            # too few channels to fix a pose: no measurement; the gap may hide a period
+            carry[K_GAP] += 1
+            out[i, C.O_VALID] = 0
+            out[i, C.O_FLAGS] = C.F_PREDICTED
+            events[C.E_PREDICTED] += 1
+            events[C.E_INVALID] += 1
+            continue
+        lock = carry[K_LOCK] > 0
+        # constant-velocity prediction from the last two valid poses
+        if lock:
+            dt_last = t[i] - carry[K_T]
+            for q in range(3):
+                pred[q] = carry[K_X + q]
+            if carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
+                r = dt_last / (carry[K_T] - carry[K_TP])
+                for q in range(3):
+                    pred[q] += r * (carry[K_X + q] - carry[K_PX + q])
+        else:
+            pred[0] = st[C.S_START_X]
+            pred[1] = st[C.S_START_Y]
+            pred[2] = st[C.S_THETA_FIXED]
+        if n_dof == 2:
+            pred[2] = st[C.S_THETA_FIXED]
+        acquired = False
+        ambiguous = False
+        if lock:
+            for q in range(3):
+                pose[q] = pred[q]
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
+                                        outside)
+        else:
+            cost, ambiguous = acquire(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
+                                      st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
+                                      st[C.S_HUBER], m, h, jac, outside, pose)
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
+                                        outside)
+            acquired = True
+        # outliers: reject the worst channel while its normalized residual is over the gate
+        while n_use > min_ch:
+            worst = -1
+            zmax = outlier_gate
+            for c in range(n_ch):
+                if use[c]:
+                    z = abs(v[c] - h[c]) * np.sqrt(inv_var[c])
+                    if z > zmax:
+                        zmax = z
+                        worst = c
+            if worst < 0:
+                break
+            use[worst] = False
+            n_use -= 1
+            rejected[worst] += 1
+            flags |= C.F_REJECTED
+            cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside)
+            iters += it2
+        # checks: residual against the noise, step against the motion
+        dof_left = max(n_use - n_dof, 1)
+        _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
+        inverse_diag(a, n_dof, diag)
+        sig = np.sqrt(max(diag[0], 0.0) + max(diag[1], 0.0))
+        bad = cost / dof_left > gate
+        if lock and not bad:
+            dt_last = t[i] - carry[K_T]
+            limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) \
+                + 8.0 * sig + 1e-3
+            if np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
+                bad = True
+        if bad and lock:
+            # re-acquire around the prediction and keep whichever explains the readings best
+            c_alt, amb = acquire(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
+                                 st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
+                                 st[C.S_HUBER], m, h, jac, outside, alt)
+            c_alt, it2, _ = _refine(mode, v, inv_var, use, alt, n_dof, st, m, h, jac, outside)
+            iters += it2
+            events[C.E_REACQUIRED] += 1
+            acquired = True
+            if c_alt < cost:
+                for q in range(3):
+                    pose[q] = alt[q]
+                cost = c_alt
+                ambiguous = amb
+            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside)
+            _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
+            inverse_diag(a, n_dof, diag)
+            bad = cost / dof_left > gate
+        if acquired:
+            flags |= C.F_ACQUIRED
+        if ambiguous:
+            flags |= C.F_AMBIGUOUS
+            events[C.E_AMBIGUOUS] += 1
+        if carry[K_GAP] > 0 and lock:
+            flags |= C.F_PERIOD_UNCERTAIN if carry[K_GAP] > 2 else 0
+        for s_ in range(outside.shape[0]):
+            if outside[s_]:
+                flags |= C.F_OUTSIDE_MAP
+        if flags & C.F_OUTSIDE_MAP:
+            events[C.E_OUTSIDE] += 1
+        valid = np.isfinite(cost) and not bad
+        jres, _ = weighted_cost(v, h, np.ones(n_ch), use)
+        out[i, C.O_X] = pose[0]
+        out[i, C.O_Y] = pose[1]
+        out[i, C.O_TH] = pose[2]
+        out[i, C.O_SX] = np.sqrt(diag[0])
+        out[i, C.O_SY] = np.sqrt(diag[1])
+        out[i, C.O_STH] = np.sqrt(diag[2]) if n_dof == 3 else 0.0
+        out[i, C.O_RES] = np.sqrt(jres / n_use)
+        out[i, C.O_ITER] = iters
+        out[i, C.O_VALID] = 1.0 if valid else 0.0
+        out[i, C.O_FLAGS] = flags
+        out[i, C.O_NIS] = cost
+        if not valid:
+            events[C.E_INVALID] += 1
+            carry[K_GAP] += 1
+            if carry[K_GAP] > st[C.S_LOST_SAMPLES]:
+                carry[K_LOCK] = 0.0
+                events[C.E_LOST] += 1
+            continue
+        # accept: shift history
+        for q in range(3):
+            carry[K_PX + q] = carry[K_X + q]
+            carry[K_X + q] = pose[q]
+        carry[K_TP] = carry[K_T]
+        carry[K_T] = t[i]
+        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if lock else 1.0
+        carry[K_LOCK] = 1.0
+        carry[K_GAP] = 0.0

@@ -1,0 +1,18 @@
+"""nls: per-sample weighted Gauss-Newton / Levenberg-Marquardt on the field model."""
+
+from __future__ import annotations
+
+from .base import Solver
+from .lstrack import CARRY_SIZE, MODE_GN, ls_track
+
+
+class NLS(Solver):
+    name = "nls"
+    description = "per-sample weighted Gauss-Newton / Levenberg-Marquardt, warm-started"
+    carry_size = CARRY_SIZE
+
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
+                  events):
+        ls_track(MODE_GN, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
+                 events)
+        return carry
