@@ -8,7 +8,6 @@ click's own (exit 2).  Heavy modules are imported inside the commands.
 
 from __future__ import annotations
 
-import sys
 import traceback
 
 import click
@@ -170,3 +169,6 @@ def fit(log, output, harmonics, basis, gap_mm):
 
     res = run(log, output, basis=basis, harmonics=_harmonics(harmonics), gap_mm=gap_mm)
     click.echo(res.summary())
+
+
+from . import cli_estimate  # noqa: E402,F401

@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InputError, ModelError
 from .field.model import load_model
-from .io.log import Log, iter_log
+from .io.log import iter_log
 from .solvers import common as C
 from .solvers.base import SolverSettings, get_solver
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["predict", "predict_many", "crlb_info"]
+__all__ = ["predict", "predict_ws", "workspace", "predict_many", "crlb_info"]
 
 
 @njit(cache=True, inline="always")
@@ -43,73 +43,120 @@ def _bspline3(u):
     return w0, w1, w2, w3, d0, d1, d2, d3
 
 
-@njit(cache=True)
-def predict(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-            map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+@njit(cache=True, error_model="numpy", fastmath=True)
+def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+               map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside, ws):
     """Fill ``h_out`` (C,) readings in V and ``jac_out`` (C, 3) dV/d(X mm, Y mm, theta rad).
 
-    ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored there).
+    ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored
+    there).  ``ws`` is a work array from :func:`workspace` (no allocation per call).
     """
     n_sensors = sensor_xy.shape[0]
     n_terms = terms.shape[0]
     X = pose[0]
     Y = pose[1]
     th = pose[2]
-    c = np.cos(th)
-    s = np.sin(th)
-    F = np.zeros((n_sensors, 3))
-    dFx = np.zeros((n_sensors, 3))
-    dFy = np.zeros((n_sensors, 3))
-    dPth = np.zeros((n_sensors, 2))
-    tcx = np.empty(hmax + 1)
-    tsx = np.empty(hmax + 1)
-    tcy = np.empty(hmax + 1)
-    tsy = np.empty(hmax + 1)
+    F = ws[0]
+    dFx = ws[1]
+    dFy = ws[2]
+    dPth = ws[3]
+    tx = ws[4, 0]  # [cos(h kx) for h in 0..hmax] + [sin(h kx) ...]
+    ty = ws[4, 1]
+    tdx = ws[4, 2]
+    tdy = ws[5, 0]
+    tcx = tx[: hmax + 1]
+    tsx = tx[hmax + 1:]
+    tcy = ty[: hmax + 1]
+    tsy = ty[hmax + 1:]
+    rot = ws[6]
+    cache = ws[7, 0]
+    F[:, :] = 0.0
+    dFx[:, :] = 0.0
+    dFy[:, :] = 0.0
+    # what depends on theta alone is cached: solvers call this many times at one theta
+    if cache[1] != 1.0 or cache[0] != th:
+        c = np.cos(th)
+        s = np.sin(th)
+        cache[0] = th
+        cache[1] = 1.0
+        cache[2] = c
+        cache[3] = s
+        for si in range(n_sensors):
+            dx = sensor_xy[si, 0]
+            dy = sensor_xy[si, 1]
+            ox = c * dx - s * dy
+            oy = s * dx + c * dy
+            rot[si, 0] = np.cos(k * ox)
+            rot[si, 1] = np.sin(k * ox)
+            rot[si, 2] = np.cos(k * oy)
+            rot[si, 3] = np.sin(k * oy)
+            rot[si, 4] = ox
+            rot[si, 5] = oy
+            dPth[si, 0] = -oy
+            dPth[si, 1] = ox
+            # world components this sensor needs: x/y channels mix Fx, Fy; z reads Fz
+            j0 = 3
+            j1 = -1
+            for ci in range(ch_sensor.shape[0]):
+                if ch_sensor[ci] == si:
+                    lo = 0 if ch_axis[ci] < 2 else 2
+                    hi = 1 if ch_axis[ci] < 2 else 2
+                    j0 = min(j0, lo)
+                    j1 = max(j1, hi)
+            rot[si, 6] = j0
+            rot[si, 7] = j1
+    c = cache[2]
+    s = cache[3]
+    ckx = np.cos(k * X)
+    skx = np.sin(k * X)
+    cky = np.cos(k * Y)
+    sky = np.sin(k * Y)
     use_map = map_coef.shape[2] > 0
     for si in range(n_sensors):
-        dx = sensor_xy[si, 0]
-        dy = sensor_xy[si, 1]
-        px = X + c * dx - s * dy
-        py = Y + s * dx + c * dy
-        dPth[si, 0] = -s * dx - c * dy
-        dPth[si, 1] = c * dx - s * dy
-        c1x = np.cos(k * px)
-        s1x = np.sin(k * px)
-        c1y = np.cos(k * py)
-        s1y = np.sin(k * py)
+        j0 = int(rot[si, 6])
+        j1 = int(rot[si, 7])
+        px = X + rot[si, 4]
+        py = Y + rot[si, 5]
+        c1x = ckx * rot[si, 0] - skx * rot[si, 1]
+        s1x = skx * rot[si, 0] + ckx * rot[si, 1]
+        c1y = cky * rot[si, 2] - sky * rot[si, 3]
+        s1y = sky * rot[si, 2] + cky * rot[si, 3]
+        # tables over harmonics h: [cos(h kx) | sin(h kx)] and their d/dx
         tcx[0] = 1.0
         tsx[0] = 0.0
         tcy[0] = 1.0
         tsy[0] = 0.0
+        tdx[0] = 0.0
+        tdx[hmax + 1] = 0.0
+        tdy[0] = 0.0
+        tdy[hmax + 1] = 0.0
         for h in range(1, hmax + 1):
-            tcx[h] = tcx[h - 1] * c1x - tsx[h - 1] * s1x
-            tsx[h] = tsx[h - 1] * c1x + tcx[h - 1] * s1x
-            tcy[h] = tcy[h - 1] * c1y - tsy[h - 1] * s1y
-            tsy[h] = tsy[h - 1] * c1y + tcy[h - 1] * s1y
+            cx = tcx[h - 1] * c1x - tsx[h - 1] * s1x
+            sx_ = tsx[h - 1] * c1x + tcx[h - 1] * s1x
+            cy = tcy[h - 1] * c1y - tsy[h - 1] * s1y
+            sy_ = tsy[h - 1] * c1y + tcy[h - 1] * s1y
+            tcx[h] = cx
+            tsx[h] = sx_
+            tcy[h] = cy
+            tsy[h] = sy_
+            hk = h * k
+            tdx[h] = -hk * sx_
+            tdx[hmax + 1 + h] = hk * cx
+            tdy[h] = -hk * sy_
+            tdy[hmax + 1 + h] = hk * cy
         for t in range(n_terms):
-            m = terms[t, 0]
-            n = terms[t, 2]
-            if terms[t, 1] == 0:
-                fx = tcx[m]
-                gx = -m * k * tsx[m]
-            else:
-                fx = tsx[m]
-                gx = m * k * tcx[m]
-            if terms[t, 3] == 0:
-                fy = tcy[n]
-                gy = -n * k * tsy[n]
-            else:
-                fy = tsy[n]
-                gy = n * k * tcy[n]
+            ix = terms[t, 0] + terms[t, 1] * (hmax + 1)
+            iy = terms[t, 2] + terms[t, 3] * (hmax + 1)
+            fx = tx[ix]
+            fy = ty[iy]
             phi = fx * fy
-            phx = gx * fy
-            phy = fx * gy
-            for j in range(3):
+            phx = tdx[ix] * fy
+            phy = fx * tdy[iy]
+            for j in range(j0, j1 + 1):
                 a = coef[si, j, t]
-                if a != 0.0:
-                    F[si, j] += a * phi
-                    dFx[si, j] += a * phx
-                    dFy[si, j] += a * phy
+                F[si, j] += a * phi
+                dFx[si, j] += a * phx
+                dFy[si, j] += a * phy
         outside[si] = 0
         if use_map:
             gu = (px - map_origin[si, 0]) / map_step
@@ -162,12 +209,29 @@ def predict(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
 
 
 @njit(cache=True)
+def workspace(n_sensors, hmax):
+    """Work array for :func:`predict_ws` (one per thread of calls; holds a theta cache)."""
+    return np.zeros((8, max(n_sensors, 3), max(2 * hmax + 2, 8)))
+
+
+@njit(cache=True)
+def predict(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+            map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+    """:func:`predict_ws` with its own work array (simpler, slower: allocates per call)."""
+    ws = workspace(sensor_xy.shape[0], hmax)
+    predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+               map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside, ws)
+
+
+@njit(cache=True)
 def predict_many(poses, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
                  map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
     """Vectorized :func:`predict` over poses (N, 3) into h_out (N, C), jac_out (N, C, 3)."""
+    ws = workspace(sensor_xy.shape[0], hmax)
     for i in range(poses.shape[0]):
-        predict(poses[i], sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-                map_coef, map_origin, map_step, map_shape, h_out[i], jac_out[i], outside[i])
+        predict_ws(poses[i], sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
+                   map_coef, map_origin, map_step, map_shape, h_out[i], jac_out[i], outside[i],
+                   ws)
 
 
 @njit(cache=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..field.kernels import predict
+from ..field.kernels import predict_ws, workspace
 
 # settings indices
 S_DOF = 0
@@ -157,7 +157,8 @@ def inverse_diag(a, n, out):
 
 
 @njit(cache=True)
-def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside):
+def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside,
+                    ws):
     """Refine ``pose`` in place by Levenberg-Marquardt-damped Gauss-Newton.
 
     Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
@@ -166,8 +167,8 @@ def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, ja
     step = np.zeros(3)
     trial = np.zeros(3)
     lam = 0.0
-    predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-            m[11], h, jac, outside)
+    predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+            m[11], h, jac, outside, ws)
     cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
     it = 0
     converged = False
@@ -186,8 +187,8 @@ def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, ja
             s = abs(step[i]) * (100.0 if i == 2 else 1.0)  # 1 mrad ~ 0.1 mm at 100 mm
             if s > smax:
                 smax = s
-        predict(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                m[11], h, jac, outside)
+        predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                m[11], h, jac, outside, ws)
         c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
         if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):
             for i in range(3):
@@ -199,8 +200,8 @@ def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, ja
                 break
         else:
             lam = 1e-2 if lam == 0.0 else lam * 10.0
-            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside)
+            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside, ws)
             cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
             if lam > 1e8 or smax < tol_mm:
                 converged = smax < tol_mm
@@ -209,8 +210,8 @@ def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, ja
 
 
 @njit(cache=True)
-def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
-            grid_n, pitch, huber, m, h, jac, outside, best_pose):
+def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
+               grid_n, pitch, huber, m, h, jac, outside, best_pose, ws):
     """Global search over one pitch (and theta): coarse grid, then Gauss-Newton from the best.
 
     The pose found is shifted by whole pitches to lie nearest (center_x, center_y).
@@ -229,8 +230,8 @@ def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range
                 pose[0] = center_x + pitch * (ix / grid_n - 0.5)
                 pose[1] = center_y + pitch * (iy / grid_n - 0.5)
                 pose[2] = th
-                predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
-                        m[10], m[11], h, jac, outside)
+                predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
+                        m[10], m[11], h, jac, outside, ws)
                 c, _ = weighted_cost(v, h, inv_var, use)
                 worst = 0
                 for q in range(1, n_keep):
@@ -248,7 +249,8 @@ def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range
             continue
         for i in range(3):
             pose[i] = keep_pose[q, i]
-        c, _, _ = gauss_newton(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac, outside)
+        c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac,
+                                  outside, ws)
         # fold into the pitch nearest the centre
         pose[0] -= pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
         pose[1] -= pitch * np.floor((pose[1] - center_y) / pitch + 0.5)
@@ -285,3 +287,20 @@ def select_channels(v, use):
         if use[c]:
             n += 1
     return n
+
+
+@njit(cache=True)
+def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside):
+    """:func:`gauss_newton_ws` with its own work array."""
+    ws = workspace(m[0].shape[0], m[7])
+    return gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac,
+                           outside, ws)
+
+
+@njit(cache=True)
+def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
+            grid_n, pitch, huber, m, h, jac, outside, best_pose):
+    """:func:`acquire_ws` with its own work array."""
+    ws = workspace(m[0].shape[0], m[7])
+    return acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
+                      grid_n, pitch, huber, m, h, jac, outside, best_pose, ws)

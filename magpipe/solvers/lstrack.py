@@ -12,11 +12,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..field.kernels import predict
+from ..field.kernels import predict_ws, workspace
 from . import common as C
 from .common import (
-    acquire,
-    gauss_newton,
+    acquire_ws,
+    gauss_newton_ws,
     inverse_diag,
     normal_equations,
     select_channels,
@@ -40,11 +40,11 @@ CARRY_SIZE = 11
 
 @njit(cache=True)
 def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac,
-                 outside):
+                 outside, ws):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
     step = np.zeros(3)
-    predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11],
-            h, jac, outside)
+    predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11],
+            h, jac, outside, ws)
     cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
     it = 0
     converged = False
@@ -57,12 +57,12 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
             trial[i] = pose[i]
         for i in range(n_dof):
             trial[i] += alpha * step[i]
-        predict(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                m[11], h, jac, outside)
+        predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                m[11], h, jac, outside, ws)
         c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
         if c1 > cost:  # J stopped decreasing: keep the previous pose
-            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside)
+            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside, ws)
             converged = True
             break
         done = cost - c1 < tol_j
@@ -76,12 +76,12 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
 
 
 @njit(cache=True)
-def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside):
+def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws):
     if mode == MODE_GN:
-        return gauss_newton(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_TOL_MM],
-                            st[C.S_HUBER], m, h, jac, outside)
+        return gauss_newton_ws(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]),
+                               st[C.S_TOL_MM], st[C.S_HUBER], m, h, jac, outside, ws)
     return glsdc_refine(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_ALPHA],
-                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside)
+                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside, ws)
 
 
 @njit(cache=True)
@@ -97,6 +97,7 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
     h = np.zeros(n_ch)
     jac = np.zeros((n_ch, 3))
     outside = np.zeros(m[0].shape[0], dtype=np.int64)
+    ws = workspace(m[0].shape[0], m[7])
     pose = np.zeros(3)
     pred = np.zeros(3)
     alt = np.zeros(3)
@@ -137,14 +138,12 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
         if lock:
             for q in range(3):
                 pose[q] = pred[q]
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
-                                        outside)
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
         else:
-            cost, ambiguous = acquire(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
+            cost, ambiguous = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
                                       st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
-                                      st[C.S_HUBER], m, h, jac, outside, pose)
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
-                                        outside)
+                                      st[C.S_HUBER], m, h, jac, outside, pose, ws)
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
             acquired = True
         # outliers: reject the worst channel while its normalized residual is over the gate
         while n_use > min_ch:
@@ -162,7 +161,7 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
             n_use -= 1
             rejected[worst] += 1
             flags |= C.F_REJECTED
-            cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside)
+            cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
             iters += it2
         # checks: residual against the noise, step against the motion
         dof_left = max(n_use - n_dof, 1)
@@ -178,10 +177,10 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                 bad = True
         if bad and lock:
             # re-acquire around the prediction and keep whichever explains the readings best
-            c_alt, amb = acquire(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
+            c_alt, amb = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
                                  st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
-                                 st[C.S_HUBER], m, h, jac, outside, alt)
-            c_alt, it2, _ = _refine(mode, v, inv_var, use, alt, n_dof, st, m, h, jac, outside)
+                                 st[C.S_HUBER], m, h, jac, outside, alt, ws)
+            c_alt, it2, _ = _refine(mode, v, inv_var, use, alt, n_dof, st, m, h, jac, outside, ws)
             iters += it2
             events[C.E_REACQUIRED] += 1
             acquired = True
@@ -190,8 +189,8 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                     pose[q] = alt[q]
                 cost = c_alt
                 ambiguous = amb
-            predict(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside)
+            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                    m[11], h, jac, outside, ws)
             _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
             inverse_diag(a, n_dof, diag)
             bad = cost / dof_left > gate

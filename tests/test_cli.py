@@ -1,0 +1,86 @@
+"""The CLI as users meet it: real files, exit codes, exact error text."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from magpipe.cli import main
+
+
+@pytest.fixture
+def run():
+    def _run(*args):
+        return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return _run
+
+
+def test_every_command_has_help(run):
+    res = run("--help")
+    assert res.exit_code == 0
+    for name, cmd in main.commands.items():
+        assert cmd.help and cmd.help.strip(), name
+        assert run(name, "--help").exit_code == 0
+
+
+def test_help_is_fast_and_imports_nothing_heavy():
+    code = ("import sys, magpipe.cli; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'pyarrow', 'pandas', 'numba') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_version(run):
+    res = run("--version")
+    assert res.exit_code == 0 and "magpipe, version" in res.output
+
+
+def test_simulate_fit_estimate_unwrap_pipeline(run, tmp_path):
+    log, model, traj = tmp_path / "z.parquet", tmp_path / "m.json", tmp_path / "t.parquet"
+    r = run("simulate", "--trajectory", "zigzag", "--duration", 8, "--seed", 3, "-o", log)
+    assert r.exit_code == 0, r.output
+    r = run("fit", log, "-o", model)
+    assert r.exit_code == 0, r.output
+    assert "residual rms per channel" in r.stdout
+    doc = json.loads(model.read_text())
+    assert set(doc["fit"]["residual_rms_v"]) == {"A_x", "A_y", "B_x", "B_y", "C_x", "C_y"}
+    for solver in ("nls", "glsdc"):
+        r = run("estimate", log, "--model", model, "--solver", solver, "-o", traj)
+        assert r.exit_code == 0, r.output
+        assert "samples/s" in r.stderr
+    r = run("unwrap", traj, "-o", tmp_path / "u.parquet")
+    assert r.exit_code == 0 and "0 ambiguous jumps in x" in r.stderr
+
+
+def test_errors_are_one_line_exit_1_and_leave_nothing(run, tmp_path):
+    r = run("fit", tmp_path / "missing.parquet", "-o", tmp_path / "m.json")
+    assert r.exit_code == 1
+    assert r.stderr == f"Error: {tmp_path / 'missing.parquet'}: no such file\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_output_may_not_overwrite_input(run, tmp_path):
+    log = tmp_path / "z.parquet"
+    run("simulate", "--duration", 1, "-o", log)
+    before = log.read_bytes()
+    r = run("unwrap", log, "--pitch-mm", 50.8, "-o", log)
+    assert r.exit_code == 1 and "would overwrite the input" in r.stderr
+    assert log.read_bytes() == before
+
+
+def test_usage_error_is_exit_2(run):
+    assert run("estimate").exit_code == 2
+    assert run("simulate", "--harmonics", "x", "-o", "a.parquet").exit_code == 2
+
+
+def test_damaged_log_gives_one_line(run, tmp_path):
+    bad = tmp_path / "bad.parquet"
+    bad.write_bytes(b"PAR1 this is not parquet")
+    r = run("fit", bad, "-o", tmp_path / "m.json")
+    assert r.exit_code == 1
+    assert r.stderr.startswith(f"Error: {bad}: not a readable Parquet file")
+    assert r.stderr.count("\n") == 1
+    assert not (tmp_path / "m.json").exists()
