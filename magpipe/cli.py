@@ -145,7 +145,7 @@ def simulate(layout, trajectory, rate_hz, duration_s, seed, field_kind, basis, h
     if field_kind == "halbach":
         from .field.halbach import HalbachConfig
 
-        halbach = HalbachConfig(pitch_mm=lay.pitch_mm, n_pitches=pitches,
+        halbach = HalbachConfig(pitch_mm=lay.pitch_mm, magnet_mm=lay.pitch_mm / 4, n_pitches=pitches,
                                 gap_mm=lay.gap_mm if gap_mm is None else gap_mm,
                                 remanence_spread=remanence_spread,
                                 direction_error_deg=direction_error_deg,
@@ -172,3 +172,4 @@ def fit(log, output, harmonics, basis, gap_mm):
 
 
 from . import cli_estimate  # noqa: E402,F401
+from . import cli_report  # noqa: E402,F401

@@ -16,9 +16,9 @@ Two patterns (``HalbachConfig.pattern``), with ``c = (1, 0, -1, 0)`` and
     ``(0, s_j, c_j)``: a cell magnetized along ``(s_i, s_j, c_i + c_j)``.  Vertical
     cells are the strong magnets (``br_strong_t``), the others are weak magnets at 45
     deg (``br_weak_t``; 1.10 / 1.43 is close to the ideal 1 / sqrt 2), and the cells
-    where the sum vanishes are empty.  Then ``Bx`` depends on ``x`` only and ``By`` on
-    ``y`` only, with harmonics 1, 5, 9, ... (the 3rd, 7th, ... stay small, from the
-    remanence ratio not being exactly sqrt 2): Kawato's eq. (1).
+    where the sum vanishes are empty.  With the ideal ratio ``Bx`` would depend on
+    ``x`` only and ``By`` on ``y`` only, with harmonics 1, 5, 9, ...: Kawato's eq. (1).
+    The real ratio adds small 3rd and 7th harmonics and terms in both ``x`` and ``y``.
 ``crossed`` (Trumper's concentrated-field matrix)
     Crossing rows and columns of Halbach arrays: strong magnets ``c_i c_j`` at even
     ``(i, j)`` in an N/S checkerboard, weak horizontal magnets ``(s_i c_j, c_i s_j, 0)``
@@ -26,17 +26,22 @@ Two patterns (``HalbachConfig.pattern``), with ``c = (1, 0, -1, 0)`` and
     field is a product pattern, ``Bx ~ sin(kx) cos(ky)``, with all odd harmonics.
 
 Both concentrate the field above the array (``+z``).  At the origin, the centre of a
-strong N-up magnet: ``Bx = By = 0`` and ``Bz`` is at its maximum; ``Bx`` is odd in
-``x`` (``~ +A sin(2 pi x / pitch)``, positive just right of the origin), ``Bz`` is even
-in ``x`` and ``y`` (``superposed``: ``~ A cos(kx) + A cos(ky)``), and for the ideal
-array ``By(x, y) = Bx(y, x)``.
+strong N-up magnet: ``Bx = By = 0`` and ``Bz`` is near its largest (the 5th harmonic
+puts a shallow dip at the centre).  ``Bx`` is odd in ``x``, ``~ +A sin(kx)`` with
+``k = 2 pi / pitch`` (positive just right of the origin), ``Bz`` is even in ``x`` and
+``y`` (``superposed``: ``~ A cos(kx) + A cos(ky)``), and for the ideal array
+``By(x, y) = Bx(y, x)``.  At a 2 mm gap, ``superposed``: ``Bx ~ 0.42 sin(kx)
+- 0.040 sin(5kx) + 0.008 sin(9kx)`` T, plus a ~2 mT 3rd harmonic and terms that also
+depend on ``y`` (``sin(2kx) cos(ky)`` and the like, up to ~10 mT; ``Bx`` changes by
+up to 24 mT peak to peak along ``y``).
 
 Imperfections
 -------------
 Drawn from ``np.random.default_rng(seed)`` for every cell (empty ones included, so
 the draws do not depend on which sigma is zero or which cells are empty): remanence
 ``* (1 + remanence_spread * N(0, 1))``, polarization rotated by a rotation vector of
-``direction_error_deg * N(0, 1)`` per axis, centre shifted by
+``direction_error_deg * N(0, 1)`` per axis (a tilt of RMS ``sqrt(2)`` times that), centre
+shifted by
 ``position_error_mm * N(0, 1)`` in x and y.  The cubes stay axis-aligned.
 
 Tabulation
@@ -99,15 +104,17 @@ class HalbachConfig:
             raise InputError(f"HalbachConfig.{name} must be {want}; got {getattr(self, name)!r}")
 
         for name in ("pitch_mm", "magnet_mm", "br_strong_t", "br_weak_t", "gap_mm"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+            if not (math.isfinite(_real(getattr(self, name))) and getattr(self, name) > 0):
                 bad(name, "a positive number")
         for name in ("remanence_spread", "direction_error_deg", "position_error_mm"):
-            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+            if not (math.isfinite(_real(getattr(self, name))) and getattr(self, name) >= 0):
                 bad(name, "a number >= 0")
         if self.magnet_mm > self.pitch_mm / 4 * (1 + 1e-12):
             bad("magnet_mm", f"at most pitch_mm / 4 = {self.pitch_mm / 4:g}")
-        if int(self.n_pitches) != self.n_pitches or self.n_pitches < 1:
-            bad("n_pitches", "a positive integer")
+        for name, low in (("n_pitches", 1), ("seed", 0)):
+            v = _real(getattr(self, name))
+            if not (v.is_integer() and v >= low):
+                bad(name, f"an integer >= {low}")
         if self.pattern not in PATTERNS:
             bad("pattern", f"one of {', '.join(PATTERNS)}")
         lim = 2 * int(self.n_pitches)
@@ -118,8 +125,8 @@ class HalbachConfig:
         if any(abs(i) > lim or abs(j) > lim for i, j in cells):
             bad("empty_cells", f"(i, j) pairs with -{lim} <= i, j <= {lim}")
         object.__setattr__(self, "n_pitches", int(self.n_pitches))
-        object.__setattr__(self, "empty_cells", cells)
         object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "empty_cells", cells)
 
     @property
     def cell_mm(self):
@@ -130,6 +137,14 @@ class HalbachConfig:
     def half_width_mm(self):
         """Half the array's side, mm (to the outer faces of the outer cells)."""
         return (4 * self.n_pitches + 1) * self.cell_mm / 2
+
+
+def _real(value):
+    """``value`` as a float, NaN when it is not a number."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
 
 
 def _magnets(cfg):
@@ -179,16 +194,31 @@ def _direct_b_t(points_mm, pos_mm, pol_t, edge_mm):
     centres_m = np.column_stack([pos_mm, np.full(n_mag, -edge_mm / 2)]) * 1e-3
     step = max(1, _CHUNK_EVALS // n_mag)
     for p0 in range(0, len(points_mm), step):
-        obs = points_mm[p0:p0 + step] * 1e-3
-        b = cuboid_field("B", np.repeat(obs, n_mag, axis=0), np.full(3, edge_mm * 1e-3),
-                         np.tile(pol_t, (len(obs), 1)), np.tile(centres_m, (len(obs), 1)),
-                         squeeze=False)
-        out[p0:p0 + step] = b.reshape(len(obs), n_mag, 3).sum(axis=1)
+        obs = points_mm[p0 : p0 + step] * 1e-3
+        b = cuboid_field(
+            "B",
+            np.repeat(obs, n_mag, axis=0),
+            np.full(3, edge_mm * 1e-3),
+            np.tile(pol_t, (len(obs), 1)),
+            np.tile(centres_m, (len(obs), 1)),
+            squeeze=False,
+        )
+        out[p0 : p0 + step] = b.reshape(len(obs), n_mag, 3).sum(axis=1)
     return out
 
 
 # parity (in x, in y) of each field component for polarization along x, y, z: 1 = odd
 _PARITY = {0: ((0, 0), (1, 1), (1, 0)), 1: ((1, 1), (0, 0), (0, 1)), 2: ((1, 0), (0, 1), (0, 0))}
+
+
+def _phases(freq, u, n):
+    """exp(-2 pi i freq u / n) (F, U) complex64, the phase reduced mod 2 pi in float64."""
+    turns = np.outer(freq, u) % n
+    ang = (turns * (-2 * np.pi / n)).astype(np.float32)
+    out = np.empty(ang.shape, dtype=np.complex64)
+    np.cos(ang, out=out.real)
+    np.sin(ang, out=out.imag)
+    return out
 
 
 def _tabulate(pos_mm, pol_t, edge_mm, z_mm, x0_mm, h_mm, m):
@@ -202,38 +232,40 @@ def _tabulate(pos_mm, pol_t, edge_mm, z_mm, x0_mm, h_mm, m):
     q = np.arange(n // 2 + 1) * h_mm
     gx, gy = np.meshgrid(q, q, indexing="ij")
     obs = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z_mm)])
+    r = np.clip((np.arange(len(q)) - reach) / _TAPER_NODES, 0, 1)
+    taper = np.cos(np.pi / 2 * r) ** 2  # beyond the needed offsets: no jump at the wrap,
+    taper = (taper[:, None] * taper[None, :])[:, :, None]  # so Fourier shifts stay exact
     quad = {}
     for j, axis in ((0, (1.0, 0, 0)), (2, (0, 0, 1.0))):
         k = _direct_b_t(obs, np.zeros((1, 2)), np.array([axis]), edge_mm)
-        quad[j] = k.reshape(len(q), len(q), 3)
-    # taper beyond the offsets the table needs: a kernel without a jump at the wrap
-    # keeps the Fourier shifts of off-node magnets exact
-    r = np.clip((np.arange(len(q)) - reach) / _TAPER_NODES, 0, 1)
-    taper = np.cos(np.pi / 2 * r) ** 2
-    for j in quad:
-        quad[j] *= (taper[:, None] * taper[None, :])[:, :, None]
-    quad[1] = quad[0][:, :, [1, 0, 2]].transpose(1, 0, 2)  # y-polarized: swap the axes
+        quad[j] = (k.reshape(len(q), len(q), 3) * taper).astype(np.float32)
+    del obs, gx, gy, k
     p = np.arange(n)
     qi = np.where(p < n - n // 2, p, p - n)
     mirror, neg = np.abs(qi), qi < 0
 
     kx = fft.fftfreq(n) * n
     ky = fft.rfftfreq(n) * n
-    ex = np.exp(-2j * np.pi / n * np.outer(kx, u[:, 0]))
-    ey = np.exp(-2j * np.pi / n * np.outer(u[:, 1], ky))
-    acc = np.zeros((3, n, len(ky)), dtype=complex)
+    ex, ey = _phases(kx, u[:, 0], n), _phases(ky, u[:, 1], n).T
+    acc = np.zeros((3, n, len(ky)), dtype=np.complex64)
     for j in range(3):
-        src = (ex * pol_t[:, j]) @ ey  # the polarization component's spectrum
+        src = (ex * pol_t[:, j].astype(np.float32)) @ ey  # the polarization's spectrum
         for i in range(3):
-            kern = quad[j][:, :, i][np.ix_(mirror, mirror)]
+            if j == 1:  # y-polarized = x-polarized with the axes swapped
+                comp = quad[0][:, :, (1, 0, 2)[i]].T
+            else:
+                comp = quad[j][:, :, i]
+            kern = comp[np.ix_(mirror, mirror)]
             odd_x, odd_y = _PARITY[j][i]
             if odd_x:
                 kern[neg, :] *= -1
             if odd_y:
                 kern[:, neg] *= -1
-            acc[i] += fft.rfft2(kern, workers=-1) * src
-        del src
-    table = np.empty((m, m, 3))
+            spec = fft.rfft2(kern, workers=-1)
+            spec *= src
+            acc[i] += spec
+        del src, spec, kern
+    table = np.empty((m, m, 3), dtype=np.float32)
     for i in range(3):
         table[:, :, i] = fft.irfft2(acc[i], s=(n, n), workers=-1)[:m, :m]
     return table
@@ -252,10 +284,18 @@ def _spline_eval(coef, x0, inv_h, lo, hi, xs, ys, out):
         fx, fy = (x - x0) * inv_h, (y - x0) * inv_h
         ix, iy = int(np.floor(fx)), int(np.floor(fy))
         tx, ty = fx - ix, fy - iy
-        wx = ((1 - tx) ** 3 / 6, (3 * tx**3 - 6 * tx**2 + 4) / 6,
-              (-3 * tx**3 + 3 * tx**2 + 3 * tx + 1) / 6, tx**3 / 6)
-        wy = ((1 - ty) ** 3 / 6, (3 * ty**3 - 6 * ty**2 + 4) / 6,
-              (-3 * ty**3 + 3 * ty**2 + 3 * ty + 1) / 6, ty**3 / 6)
+        wx = (
+            (1 - tx) ** 3 / 6,
+            (3 * tx**3 - 6 * tx**2 + 4) / 6,
+            (-3 * tx**3 + 3 * tx**2 + 3 * tx + 1) / 6,
+            tx**3 / 6,
+        )
+        wy = (
+            (1 - ty) ** 3 / 6,
+            (3 * ty**3 - 6 * ty**2 + 4) / 6,
+            (-3 * ty**3 + 3 * ty**2 + 3 * ty + 1) / 6,
+            ty**3 / 6,
+        )
         b0 = b1 = b2 = 0.0
         for a in range(4):
             for b in range(4):
@@ -311,9 +351,9 @@ class HalbachField:
         self._coef = None
         if not tabulate:
             return
-        if not (np.isfinite(grid_mm) and 0 < grid_mm <= config.gap_mm / 4):
-            raise InputError(f"grid_mm must be in (0, gap_mm / 4 = {config.gap_mm / 4:g}]; "
-                             f"got {grid_mm!r}")
+        top = config.gap_mm / 4  # finer than the gap: the table's shifts stay exact
+        if not (math.isfinite(_real(grid_mm)) and 0 < grid_mm <= top):
+            raise InputError(f"grid_mm must be in (0, gap_mm / 4 = {top:g}]; got {grid_mm!r}")
         h = config.cell_mm / math.ceil(config.cell_mm / grid_mm - 1e-9)
         self.table_half_mm = config.half_width_mm + config.pitch_mm / 2
         half_nodes = math.ceil(self.table_half_mm / h - 1e-9) + _PAD_NODES
@@ -330,14 +370,21 @@ class HalbachField:
         key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
         folder = _cache_dir(cache_dir)
         path = folder / f"halbach-{key}.npz"
-        with contextlib.suppress(OSError, ValueError, KeyError):
+        with contextlib.suppress(Exception):  # a missing or damaged file is recomputed
             with np.load(path) as f:
                 if str(f["key"]) == key and f["b_t"].shape == (m, m, 3):
                     self.cache_path = path
                     return f["b_t"]
         t0 = time.perf_counter()
-        table = _tabulate(self.positions_mm, self.polarizations_t, self.config.magnet_mm,
-                          self.config.gap_mm, self._x0, h, m)
+        table = _tabulate(
+            self.positions_mm,
+            self.polarizations_t,
+            self.config.magnet_mm,
+            self.config.gap_mm,
+            self._x0,
+            h,
+            m,
+        )
         self.tabulation_s = time.perf_counter() - t0
         with contextlib.suppress(OSError, InputError):  # an unwritable cache only costs time
             folder.mkdir(parents=True, exist_ok=True)
@@ -364,8 +411,12 @@ class HalbachField:
         ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
         if np.any(ok & (z <= 0)):
             raise InputError(f"z_mm must be above the magnets (> 0); got {z[ok].min():g}")
-        out[ok] = _direct_b_t(np.column_stack([x[ok], y[ok], z[ok]]), self.positions_mm,
-                              self.polarizations_t, self.config.magnet_mm)
+        out[ok] = _direct_b_t(
+            np.column_stack([x[ok], y[ok], z[ok]]),
+            self.positions_mm,
+            self.polarizations_t,
+            self.config.magnet_mm,
+        )
         return out
 
     def field_direct_t(self, x_mm, y_mm, z_mm=None):
@@ -397,15 +448,17 @@ class HalbachField:
         if self._coef is None:
             return self._direct(x, y, z).reshape(*shape, 3)
         out = np.empty((x.size, 3))
-        at_gap = z == self.config.gap_mm
-        sel = slice(None) if z_mm is None or at_gap.all() else np.flatnonzero(at_gap)
-        xs, ys = (x, y) if isinstance(sel, slice) else (x[sel], y[sel])
-        part = np.empty((xs.size, 3))
-        off = _spline_eval(self._coef, self._x0, 1.0 / self.grid_mm, -self.table_half_mm,
-                           self.table_half_mm, xs, ys, part)
-        out[sel] = part
-        rest = ~at_gap
-        rest[np.flatnonzero(at_gap)[off] if not isinstance(sel, slice) else off] = True
+        args = (self._coef, self._x0, 1.0 / self.grid_mm, -self.table_half_mm, self.table_half_mm)
+        at_gap = None if z_mm is None else z == self.config.gap_mm
+        if at_gap is None or at_gap.all():
+            rest = _spline_eval(*args, x, y, out)
+        else:
+            on = np.flatnonzero(at_gap)
+            part = np.empty((on.size, 3))
+            off = _spline_eval(*args, x[on], y[on], part)
+            out[on] = part
+            rest = ~at_gap
+            rest[on[off]] = True
         if rest.any():
             out[rest] = self._direct(x[rest], y[rest], z[rest])
         return out.reshape(*shape, 3)

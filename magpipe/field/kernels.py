@@ -8,7 +8,10 @@ series over the sensor's world position ``P = (X, Y) + R(theta) d_s``::
 
     F_sj(P) = sum_t coef[s, j, t] * trig(sx_t, m_t k Px) * trig(sy_t, n_t k Py)
 
-with ``trig(0, .) = cos`` and ``trig(1, .) = sin``, ``k = 2 pi / pitch``.  A channel
+with ``trig(0, .) = cos`` and ``trig(1, .) = sin``, ``k = 2 pi / pitch``.  A full
+basis (every product) comes in its dense product form instead: ``terms[0] = (-1, L, 0, 0)``,
+``terms[1:L+1]`` the compact function list ``(m, sx, m, sx)`` and ``coef[s, j]`` the
+flattened L x L matrix C with ``F = f_x^T C f_y`` (regular loops, no index per term).  A channel
 reads the body-frame component of its sensor's field plus an offset::
 
     x axis:  off + cos(theta) F_x + sin(theta) F_y
@@ -70,6 +73,12 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
     tsy = ty[hmax + 1:]
     rot = ws[6]
     cache = ws[7, 0]
+    gx = ws[8, 0]
+    gdx = ws[8, 1]
+    gy = ws[8, 2]
+    gdy = ws[8, 3]
+    dense = terms[0, 0] < 0
+    nl = terms[0, 1] if dense else 0
     F[:, :] = 0.0
     dFx[:, :] = 0.0
     dFy[:, :] = 0.0
@@ -144,19 +153,46 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
             tdx[hmax + 1 + h] = hk * cx
             tdy[h] = -hk * sy_
             tdy[hmax + 1 + h] = hk * cy
-        for t in range(n_terms):
-            ix = terms[t, 0] + terms[t, 1] * (hmax + 1)
-            iy = terms[t, 2] + terms[t, 3] * (hmax + 1)
-            fx = tx[ix]
-            fy = ty[iy]
-            phi = fx * fy
-            phx = tdx[ix] * fy
-            phy = fx * tdy[iy]
+        if dense:
+            # product form F = fx^T C fy over the compact function list (full basis)
+            for a in range(nl):
+                ia = terms[1 + a, 0] + terms[1 + a, 1] * (hmax + 1)
+                gx[a] = tx[ia]
+                gdx[a] = tdx[ia]
+                gy[a] = ty[ia]
+                gdy[a] = tdy[ia]
             for j in range(j0, j1 + 1):
-                a = coef[si, j, t]
-                F[si, j] += a * phi
-                dFx[si, j] += a * phx
-                dFy[si, j] += a * phy
+                fj = 0.0
+                fxj = 0.0
+                fyj = 0.0
+                for a in range(nl):
+                    u = 0.0
+                    w = 0.0
+                    row = a * nl
+                    for b in range(nl):
+                        cc = coef[si, j, row + b]
+                        u += cc * gy[b]
+                        w += cc * gdy[b]
+                    fj += gx[a] * u
+                    fxj += gdx[a] * u
+                    fyj += gx[a] * w
+                F[si, j] += fj
+                dFx[si, j] += fxj
+                dFy[si, j] += fyj
+        else:
+            for t in range(n_terms):
+                ix = terms[t, 0] + terms[t, 1] * (hmax + 1)
+                iy = terms[t, 2] + terms[t, 3] * (hmax + 1)
+                fx = tx[ix]
+                fy = ty[iy]
+                phi = fx * fy
+                phx = tdx[ix] * fy
+                phy = fx * tdy[iy]
+                for j in range(j0, j1 + 1):
+                    a = coef[si, j, t]
+                    F[si, j] += a * phi
+                    dFx[si, j] += a * phx
+                    dFy[si, j] += a * phy
         outside[si] = 0
         if use_map:
             gu = (px - map_origin[si, 0]) / map_step
@@ -211,7 +247,7 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
 @njit(cache=True)
 def workspace(n_sensors, hmax):
     """Work array for :func:`predict_ws` (one per thread of calls; holds a theta cache)."""
-    return np.zeros((8, max(n_sensors, 3), max(2 * hmax + 2, 8)))
+    return np.zeros((9, max(n_sensors, 4), max(2 * hmax + 2, 8)))
 
 
 @njit(cache=True)

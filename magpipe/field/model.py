@@ -53,7 +53,7 @@ class ModelArrays(NamedTuple):
     """The model as fixed-shape arrays, in the argument order of the kernels."""
 
     sensor_xy: np.ndarray  # (S, 2) mm, body frame
-    terms: np.ndarray  # (T, 4) int64
+    terms: np.ndarray  # (T, 4) int64, or the dense product form's header (full basis)
     coef: np.ndarray  # (S, 3, T) V
     offset: np.ndarray  # (C,) V
     ch_sensor: np.ndarray  # (C,) int64
@@ -137,10 +137,13 @@ class FieldModel:
             mo = np.ascontiguousarray(rm.origin_mm, dtype=np.float64)
             step = float(rm.step_mm)
             shape = np.tile(np.array(mc.shape[2:], dtype=np.int64), (n_s, 1))
+        terms, coef = self.terms, self.coef
+        if self.basis == "full":
+            terms, coef = _dense_form(terms, coef, self.harmonics)
         return ModelArrays(
             sensor_xy=np.array([[s.x_mm, s.y_mm] for s in lay.sensors], dtype=np.float64),
-            terms=self.terms,
-            coef=np.ascontiguousarray(self.coef, dtype=np.float64),
+            terms=terms,
+            coef=np.ascontiguousarray(coef, dtype=np.float64),
             offset=np.ascontiguousarray(self.offset_v, dtype=np.float64),
             ch_sensor=np.array(lay.channel_sensor, dtype=np.int64),
             ch_axis=np.array(lay.channel_axis, dtype=np.int64),
@@ -271,6 +274,18 @@ class FieldModel:
         return cls(layout=lay, basis=basis, harmonics=harmonics, coef=coef, offset_v=offset,
                    noise_v=noise, gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
                    fit_info=doc.get("fit", {}), residual_map=rmap)
+
+
+def _dense_form(terms, coef, harmonics):
+    """The full basis as the kernels' dense product form (see kernels' docstring)."""
+    funcs = [(0, 0)] + [(h, sx) for h in sorted(harmonics) for sx in (0, 1)]
+    index = {f: i for i, f in enumerate(funcs)}
+    nl = len(funcs)
+    dense = np.zeros(coef.shape[:2] + (nl * nl,))
+    for t, (m, sx, n, sy) in enumerate(terms):
+        dense[:, :, index[(m, sx)] * nl + index[(n, sy)]] = coef[:, :, t]
+    head = np.array([[-1, nl, 0, 0]] + [[m, sx, m, sx] for m, sx in funcs], dtype=np.int64)
+    return head, dense
 
 
 def _world_components(axes):
