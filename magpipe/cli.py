@@ -77,6 +77,14 @@ def main(ctx, verbose):
     model, estimate trajectories, unwrap periods, calibrate, and report.
     """
     ctx.meta["magpipe.verbose"] = verbose
+    # SIGTERM unwinds like Ctrl-C, so temp files are removed and earlier outputs stay intact
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
+
+
+def _terminate(signum, frame):
+    raise SystemExit(128 + signum)
 
 
 @main.command()
@@ -117,7 +125,7 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
 @click.option("--misalign-deg", default=0.0, show_default=True, help="Sensor axis misalignment, deg (1 sigma).")
 @click.option("--sensor-pos-error-mm", default=0.0, show_default=True,
               help="Sensor position errors on the platen, mm (1 sigma).")
-@click.option("--pitches", default=10, show_default=True, help="Halbach: array size in pitches.")
+@click.option("--pitches", default=12, show_default=True, help="Halbach: array size in pitches.")
 @click.option("--gap-mm", default=None, type=float, help="Halbach: air gap, mm (default: the layout's).")
 @click.option("--remanence-spread", default=0.0, show_default=True, help="Halbach: per-magnet remanence spread (0.01 = 1%).")
 @click.option("--direction-error-deg", default=0.0, show_default=True, help="Halbach: magnetization direction error, deg.")

@@ -17,6 +17,7 @@ from .errors import InputError, ModelError
 from .field.model import load_model
 from .io.log import iter_log
 from .solvers import common as C
+from .screen import StuckScreen
 from .solvers.base import SolverSettings, get_solver
 
 __all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT",
@@ -52,7 +53,7 @@ class EstimateResult:
     elapsed_s: float
     events: dict
     rejected: dict
-    trajectory: Trajectory | None = None
+    warnings: list = field(default_factory=list)
 
     @property
     def samples_per_s(self):
@@ -68,6 +69,7 @@ class EstimateResult:
             lines.append(f"events: {ev}")
         if rej:
             lines.append(f"rejected readings: {rej}")
+        lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
 
@@ -147,11 +149,12 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
     carry = solver.init_carry(model, settings)
     rejected = np.zeros(len(lay.channels), dtype=np.int64)
     events = np.zeros(C.N_EVENTS, dtype=np.int64)
+    screen = StuckScreen(lay.channels)
     n = n_valid = 0
     t0 = time.perf_counter()
     for lg in batches:
-        readings = np.ascontiguousarray(lg.readings_v, dtype=np.float64)
         t = np.ascontiguousarray(lg.t_s, dtype=np.float64)
+        readings = np.ascontiguousarray(screen.apply(t, lg.readings_v), dtype=np.float64)
         out = np.empty((len(t), C.N_OUT))
         carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
         cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm,
@@ -181,6 +184,8 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         "samples_per_s": n / elapsed if elapsed > 0 else None,
         "events": dict(zip(EVENT_NAMES, map(int, events), strict=True)),
         "rejected": dict(zip(lay.channels, map(int, rejected), strict=True)),
+        "stuck_excluded": dict(zip(lay.channels, map(int, screen.excluded), strict=True)),
+        "warnings": screen.warnings(),
     }
     return info, stats
 
@@ -262,4 +267,4 @@ def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise
         writer.footer = {**info, "stats": stats,
                          "caltable": None if cal is None else cal.describe(caltable)}
     return EstimateResult(str(output), solver, stats["samples"], stats["valid"],
-                          stats["elapsed_s"], stats["events"], stats["rejected"])
+                          stats["elapsed_s"], stats["events"], stats["rejected"], stats["warnings"])

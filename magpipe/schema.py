@@ -32,7 +32,10 @@ def validate(doc, name, path):
     import jsonschema
 
     validator = jsonschema.Draft202012Validator(load_schema(name))
-    errors = sorted(validator.iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
+    try:
+        errors = sorted(validator.iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
+    except RecursionError:
+        raise FormatError("JSON nested too deeply", path=path) from None
     if errors:
         err = errors[0]
         raise FormatError(f"{_where(err)}: {err.message}", path=path)
@@ -53,4 +56,6 @@ def read_json(path, name):
                           path=path) from None
     except IsADirectoryError:
         raise FormatError("is a folder, expected a JSON file", path=path) from None
+    except RecursionError:
+        raise FormatError("JSON nested too deeply", path=path) from None
     return validate(doc, name, path)

@@ -90,7 +90,7 @@ class HalbachConfig:
     magnet_mm: float = 12.7  # cube edge; a pitch holds 4x4 cells of pitch/4
     br_strong_t: float = 1.43  # vertically magnetized magnets (NdFeB50)
     br_weak_t: float = 1.10  # horizontally / 45-deg magnetized magnets (NdFeB30)
-    n_pitches: int = 10  # n_pitches x n_pitches pitches (+1 closing cell), centred on (0, 0)
+    n_pitches: int = 12  # n_pitches x n_pitches pitches (+1 closing cell), centred on (0, 0)
     gap_mm: float = 2.0  # sensor height above the magnets' top surface
     remanence_spread: float = 0.0  # relative 1-sigma spread per magnet (0.01 = 1%)
     direction_error_deg: float = 0.0  # 1-sigma magnetization direction error per magnet

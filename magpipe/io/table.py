@@ -118,13 +118,17 @@ def open_table(path, expected_format=None):
     if raw is not None:
         try:
             meta = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             raise FormatError("damaged magpipe metadata in the Parquet footer", path=path) from None
+        if not isinstance(meta, dict):
+            raise FormatError("damaged magpipe metadata in the Parquet footer: not a JSON object",
+                              path=path)
     raw_footer = (pf.metadata.metadata or {}).get(FOOTER_KEY)
     if raw_footer is not None:
         try:
-            meta.update(json.loads(raw_footer))
-        except (json.JSONDecodeError, UnicodeDecodeError):
+            footer = json.loads(raw_footer)
+            meta.update(footer if isinstance(footer, dict) else {})
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             raise FormatError("damaged magpipe metadata in the Parquet footer", path=path) from None
     if expected_format is not None:
         got = meta.get("format")

@@ -85,6 +85,24 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws):
 
 
 @njit(cache=True)
+def _worst_channel(v, h, inv_var, use):
+    """(index, normalized residual) of the worst used channel, and the second worst's."""
+    worst = -1
+    z1 = 0.0
+    z2 = 0.0
+    for c in range(v.shape[0]):
+        if use[c]:
+            z = abs(v[c] - h[c]) * np.sqrt(inv_var[c])
+            if z > z1:
+                z2 = z1
+                z1 = z
+                worst = c
+            elif z > z2:
+                z2 = z
+    return worst, z1, z2
+
+
+@njit(cache=True)
 def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
     """Track a batch of samples; fills ``out`` and updates ``carry`` in place."""
     n, n_ch = readings.shape
@@ -135,34 +153,39 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
             pred[2] = st[C.S_THETA_FIXED]
         acquired = False
         ambiguous = False
+        n_rej = 0
         if lock:
             for q in range(3):
                 pose[q] = pred[q]
+            # a gross outlier shows at the prediction already: drop it before it drags the fit
+            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                       m[11], h, jac, outside, ws)
+            worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
+            if worst >= 0 and zmax > 4.0 * outlier_gate and z2 < outlier_gate and n_use > min_ch:
+                use[worst] = False
+                n_use -= 1
+                rejected[worst] += 1
+                n_rej += 1
+                flags |= C.F_REJECTED
             cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
         else:
             cost, ambiguous = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
-                                      st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
-                                      st[C.S_HUBER], m, h, jac, outside, pose, ws)
+                                         st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
+                                         st[C.S_HUBER], m, h, jac, outside, pose, ws)
             cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
             acquired = True
-        # outliers: reject the worst channel while its normalized residual is over the gate
-        while n_use > min_ch:
-            worst = -1
-            zmax = outlier_gate
-            for c in range(n_ch):
-                if use[c]:
-                    z = abs(v[c] - h[c]) * np.sqrt(inv_var[c])
-                    if z > zmax:
-                        zmax = z
-                        worst = c
-            if worst < 0:
-                break
-            use[worst] = False
-            n_use -= 1
-            rejected[worst] += 1
-            flags |= C.F_REJECTED
-            cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
-            iters += it2
+        # an outlier left after the fit: reject the worst channel (one per sample at most,
+        # so a wrong pose cannot discard the channels that contradict it)
+        if n_rej == 0 and n_use > min_ch:
+            worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
+            if worst >= 0 and zmax > outlier_gate:
+                use[worst] = False
+                n_use -= 1
+                rejected[worst] += 1
+                flags |= C.F_REJECTED
+                cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
+                                          outside, ws)
+                iters += it2
         # checks: residual against the noise, step against the motion
         dof_left = max(n_use - n_dof, 1)
         _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
@@ -232,6 +255,7 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
             carry[K_X + q] = pose[q]
         carry[K_TP] = carry[K_T]
         carry[K_T] = t[i]
-        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if lock else 1.0
+        # a pose re-acquired away from the prediction gives no velocity
+        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not acquired) else 1.0
         carry[K_LOCK] = 1.0
         carry[K_GAP] = 0.0
