@@ -52,8 +52,15 @@ def atomic_path(path, suffix=None):
         if not folder.is_dir():
             raise InputError(f"output folder {folder} does not exist", path=path)
         suffix = suffix if suffix is not None else target.suffix
-    fd, tmp = tempfile.mkstemp(prefix=".magpipe-", suffix=(suffix or "") + ".tmp", dir=folder)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".magpipe-", suffix=(suffix or "") + ".tmp", dir=folder)
+    except OSError as exc:
+        raise InputError(f"cannot write the output ({exc.strerror})", path=path) from None
     os.close(fd)
+    # mkstemp makes the file 0600; give it the permissions an ordinary new file gets
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         yield Path(tmp)
         if to_stdout:
@@ -65,6 +72,12 @@ def atomic_path(path, suffix=None):
             os.unlink(tmp)
         else:
             os.replace(tmp, target)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"cannot write the output ({exc.strerror or exc})", path=path) from None
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)

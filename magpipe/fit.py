@@ -21,7 +21,10 @@ from .io.log import Log, iter_log
 __all__ = ["FitResult", "fit", "fit_log", "HARMONIC_CANDIDATES"]
 
 COND_LIMIT = 1e8
-HARMONIC_CANDIDATES = ((1,), (1, 3), (1, 5), (1, 3, 5), (1, 3, 5, 7), (1, 3, 5, 7, 9))
+# odd harmonics are what an ideal Halbach matrix has; even ones appear when the weak/strong
+# remanence ratio is not 1/sqrt(2) or the magnets are imperfect (seen on the physical model)
+HARMONIC_CANDIDATES = ((1,), (1, 3), (1, 5), (1, 3, 5), (1, 3, 5, 7), (1, 3, 5, 7, 9),
+                       (1, 2, 3, 5), (1, 2, 3, 4, 5, 7, 9), (1, 2, 3, 4, 5, 6, 7, 8, 9))
 _AUTO_SAMPLES = 300_000
 _HOLDOUT_BLOCKS = 5
 
@@ -143,12 +146,15 @@ def _check_reference(lg, path):
                          "an encoder or the simulator's truth)", path=path)
 
 
-def _fit_once(source, layout, basis, harmonics, gap_mm, path, select=None, batch_rows=200_000):
+def _fit_once(source, layout, basis, harmonics, gap_mm, path, select=None):
     """Fit one basis/harmonic set; ``select(lg) -> bool mask`` picks training rows."""
     terms = make_terms(basis, harmonics)
     k = 2 * np.pi / layout.pitch_mm
     qrs = [_QR(len(s.axes) + len(terms) * len(_world_components(s.axes)))
            for s in layout.sensors]
+    # design blocks of ~30 MB whatever the basis size
+    p_max = max(q.r.shape[1] for q in qrs)
+    batch_rows = int(np.clip(4e6 / p_max, 2000, 200_000))
     col = 0
     spans = [np.inf, -np.inf, np.inf, -np.inf]
     n_total = 0
@@ -279,6 +285,12 @@ def _subsample(source, n_max):
                first.meta)
 
 
+def _num_rows(path):
+    import pyarrow.parquet as pq
+
+    return pq.ParquetFile(str(path)).metadata.num_rows
+
+
 def _offsets(batches):
     i0 = 0
     for lg in batches:
@@ -292,7 +304,8 @@ def _holdout_mask(t_s, t0, t1, held):
     return (block % _HOLDOUT_BLOCKS == 2) == held
 
 
-def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=None):
+def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=None,
+            max_samples=2_000_000):
     """Fit the field model to a log (a :class:`Log` or a log file path).
 
     Parameters
@@ -301,6 +314,8 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
     basis : ``separable``, ``full`` or ``auto`` (chosen by held-out residual)
     harmonics : sequence of int, or ``auto`` (chosen by held-out residual)
     gap_mm : float, the air gap the coefficients hold at (default: the layout's)
+    max_samples : a longer log is fitted on an evenly strided subsample of this many
+        samples (the coefficients are fixed long before; the fit cost grows with N p^2)
 
     Returns
     -------
@@ -342,6 +357,10 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
         chosen = min((c for c in candidates if c["holdout_rms_v"] <= 1.02 * best),
                      key=lambda c: c["terms"])
         basis, harmonics = chosen["basis"], tuple(chosen["harmonics"])
+    n_rows = len(source) if isinstance(source, Log) else _num_rows(source)
+    subsampled = n_rows > max_samples
+    if subsampled:
+        source = _subsample(source, max_samples)
     terms, qrs, n, spans = _fit_once(source, layout, basis, harmonics, gap, path)
     model, cu, ou, cond = _assemble(layout, basis, harmonics, terms, qrs, gap, path, spans)
     ss, cnt = _residuals(source, model)
@@ -374,6 +393,8 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
     }
     if candidates:
         fit_info["candidates"] = candidates
+    if subsampled:
+        fit_info["subsampled_from"] = int(n_rows)
     from dataclasses import replace
 
     model = replace(model, noise_v=noise, fit_info=fit_info)

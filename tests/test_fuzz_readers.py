@@ -211,10 +211,8 @@ def test_layout_mutated_bytes(blob):
     _read_layout_text(blob)
 
 
-# -- found by these tests in readers outside ingest; reported, fix pending --------------------
+# -- cases the fuzzing found in the readers outside ingest (now fixed there) -----------------
 
-@pytest.mark.xfail(reason="table.open_table: magpipe metadata that is JSON but not an object "
-                          "escapes as AttributeError", strict=False)
 @pytest.mark.parametrize("meta", [b"[1]", b'"log"', b"3"])
 def test_read_log_metadata_not_an_object(tmp_path, meta):
     import pyarrow as pa
@@ -226,8 +224,6 @@ def test_read_log_metadata_not_an_object(tmp_path, meta):
         read_log(tmp_path / "log.parquet")
 
 
-@pytest.mark.xfail(reason="schema.read_json: deeply nested JSON escapes as RecursionError",
-                   strict=False)
 def test_read_json_deep_nesting(tmp_path):
     path = tmp_path / "layout.json"
     path.write_text("[" * 100_000 + "]" * 100_000)

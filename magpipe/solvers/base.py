@@ -52,7 +52,7 @@ class SolverSettings:
     start_x_mm: float | None = None
     start_y_mm: float | None = None
     max_iter: int = 20
-    tol_mm: float = 1e-4
+    tol_mm: float = 2e-4
     alpha: float = 0.2
     tol_j: float = 1e-3
     residual_gate: float = 10.0

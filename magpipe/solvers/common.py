@@ -164,11 +164,26 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
     Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
     returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
     """
+    return gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac,
+                             outside, ws, False)
+
+
+@njit(cache=True)
+def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside,
+                      ws, have_h):
+    """:func:`gauss_newton_ws`; with ``have_h`` the caller has h, jac at ``pose`` already.
+
+    Converged when a step is below ``tol_mm``, or when the error a Gauss-Newton step
+    leaves (quadratic in the step: ~ k step^2 with k the fundamental's wavenumber)
+    is below it.
+    """
     step = np.zeros(3)
     trial = np.zeros(3)
     lam = 0.0
-    predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-            m[11], h, jac, outside, ws)
+    k_curv = 2.0 * m[6]
+    if not have_h:
+        predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                   m[11], h, jac, outside, ws)
     cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
     it = 0
     converged = False
@@ -195,7 +210,7 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
                 pose[i] = trial[i]
             cost, a, g = c1, a1, g1
             lam = 0.0 if lam < 1e-3 else lam * 0.1
-            if smax < tol_mm:
+            if smax < tol_mm or (lam == 0.0 and k_curv * smax * smax < tol_mm):
                 converged = True
                 break
         else:

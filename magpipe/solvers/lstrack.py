@@ -16,7 +16,7 @@ from ..field.kernels import predict_ws, workspace
 from . import common as C
 from .common import (
     acquire_ws,
-    gauss_newton_ws,
+    gauss_newton_core,
     inverse_diag,
     normal_equations,
     select_channels,
@@ -40,11 +40,12 @@ CARRY_SIZE = 11
 
 @njit(cache=True)
 def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac,
-                 outside, ws):
+                 outside, ws, have_h=False):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
     step = np.zeros(3)
-    predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11],
-            h, jac, outside, ws)
+    if not have_h:
+        predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                   m[11], h, jac, outside, ws)
     cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
     it = 0
     converged = False
@@ -76,12 +77,12 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
 
 
 @njit(cache=True)
-def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws):
+def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h=False):
     if mode == MODE_GN:
-        return gauss_newton_ws(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]),
-                               st[C.S_TOL_MM], st[C.S_HUBER], m, h, jac, outside, ws)
+        return gauss_newton_core(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]),
+                                 st[C.S_TOL_MM], st[C.S_HUBER], m, h, jac, outside, ws, have_h)
     return glsdc_refine(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_ALPHA],
-                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside, ws)
+                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside, ws, have_h)
 
 
 @njit(cache=True)
@@ -167,7 +168,8 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                 rejected[worst] += 1
                 n_rej += 1
                 flags |= C.F_REJECTED
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside,
+                                        ws, True)
         else:
             cost, ambiguous = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
                                          st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
