@@ -112,7 +112,9 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
               help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet of t_s, x_mm, y_mm[, theta_rad].")
 @click.option("--rate", "rate_hz", default=800.0, show_default=True, help="Sampling rate, Hz.")
 @click.option("--duration", "duration_s", default=10.0, show_default=True, help="Length, s.")
-@click.option("--seed", default=1, show_default=True, help="Seed of every random draw.")
+@click.option("--seed", default=1, show_default=True, help="Seed of the run's noise.")
+@click.option("--sensor-seed", default=0, show_default=True,
+              help="Seed of the sensors' imperfections (the same platen across runs).")
 @click.option("--field", "field_kind", type=click.Choice(["fourier", "halbach"]), default="fourier",
               show_default=True, help="Fourier model or physical Halbach matrix (magpylib).")
 @click.option("--basis", type=click.Choice(["separable", "full"]), default="separable",
@@ -132,7 +134,7 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
 @click.option("--magnet-pos-error-mm", default=0.0, show_default=True, help="Halbach: magnet position error, mm.")
 @click.option("--magnet-seed", default=0, show_default=True, help="Halbach: seed of the fabrication errors.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
-def simulate(layout, trajectory, rate_hz, duration_s, seed, field_kind, basis, harmonics,
+def simulate(layout, trajectory, rate_hz, duration_s, seed, sensor_seed, field_kind, basis, harmonics,
              amplitude_v, noise_mv, offset_mv, gain_error, misalign_deg, sensor_pos_error_mm,
              pitches, gap_mm, remanence_spread, direction_error_deg, magnet_pos_error_mm,
              magnet_seed, output):
@@ -159,7 +161,7 @@ def simulate(layout, trajectory, rate_hz, duration_s, seed, field_kind, basis, h
                                 direction_error_deg=direction_error_deg,
                                 position_error_mm=magnet_pos_error_mm, seed=magnet_seed)
     res = run(lay, output, trajectory=trajectory, rate_hz=rate_hz, duration_s=duration_s,
-              seed=seed, field=field_kind, basis=basis, harmonics=hs, amplitude_v=amplitude_v,
+              seed=seed, sensor_seed=sensor_seed, field=field_kind, basis=basis, harmonics=hs, amplitude_v=amplitude_v,
               imperfections=imp, halbach=halbach)
     _say(res.summary())
 

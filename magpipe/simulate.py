@@ -140,8 +140,8 @@ def _readings(source, layout, poses, drawn):
 
 def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=10.0, seed=1,
              field="fourier", basis="separable", harmonics=(1, 5), amplitude_v=0.4,
-             imperfections=None, halbach=None, truth_model=None, field_seed=0,
-             batch_samples=500_000):
+             imperfections=None, halbach=None, truth_model=None, field_seed=0, sensor_seed=0,
+             gap_mm=None, batch_samples=500_000):
     """Simulate a Hall log and write it to ``output``; return a :class:`SimResult`.
 
     Parameters
@@ -153,11 +153,17 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
     seed : int, seeds the run's random draws (noise, sensor imperfections)
     field_seed : int, seeds the true Fourier field's per-sensor variations (the same array
         across runs unless changed)
+    sensor_seed : int, seeds the sensors' offsets, gains, misalignments and position errors
+        (the same platen across runs unless changed)
     field : ``fourier`` or ``halbach``
     basis, harmonics, amplitude_v : the true Fourier field (``field="fourier"``)
     imperfections : Imperfections
     halbach : magpipe.field.halbach.HalbachConfig for ``field="halbach"``
     truth_model : FieldModel, overrides the default Fourier truth
+    gap_mm : float, the sensors' air gap, mm.  Fourier: the truth moved there by
+        ``FieldModel.with_gap`` (Laplace decay) and a ``z_mm`` reference column added
+        (none when None: the truth's own gap).  Halbach: the config's gap (default the
+        layout's); its logs always carry ``z_mm``.
     """
     layout = load_layout(layout)
     imp = imperfections or Imperfections()
@@ -165,19 +171,29 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
         raise InputError(f"field must be one of {', '.join(FIELDS)}; got {field!r}")
     if rate_hz <= 0 or duration_s <= 0:
         raise InputError(f"rate and duration must be positive; got {rate_hz} Hz, {duration_s} s")
+    if gap_mm is not None and not (isinstance(gap_mm, (int, float)) and 0 < gap_mm < np.inf):
+        raise InputError(f"gap_mm must be a positive number; got {gap_mm!r}")
     rng = np.random.default_rng(seed)
-    drawn = _draw(rng, layout, imp)
-    meta = {"simulation": {"field": field, "seed": seed, "imperfections": asdict(imp),
+    # the sensors' imperfections belong to the hardware, not to the run: their own seed
+    drawn = _draw(np.random.default_rng(sensor_seed), layout, imp)
+    meta = {"simulation": {"field": field, "seed": seed, "sensor_seed": sensor_seed,
+                           "imperfections": asdict(imp),
                            "drawn": {k: np.asarray(v).tolist() for k, v in drawn.items()}}}
     if field == "fourier":
         truth = truth_model or default_truth_model(layout, basis, harmonics, amplitude_v, field_seed)
         truth = replace(truth, noise_v=np.full(len(layout.channels), max(imp.noise_v, 1e-9)))
+        truth = truth.with_gap(gap_mm)  # the log's truth, at the log's gap
+        z_mm = None if gap_mm is None else truth.gap_mm
         source = _FourierSource(truth)
         meta["simulation"]["truth_model"] = truth.to_dict()
     else:
         from .field.halbach import HalbachConfig, HalbachField
 
-        cfg = halbach or HalbachConfig(gap_mm=layout.gap_mm)
+        cfg = halbach or HalbachConfig(gap_mm=layout.gap_mm if gap_mm is None else gap_mm)
+        if gap_mm is not None and abs(float(gap_mm) - cfg.gap_mm) > 1e-12:
+            raise InputError(f"gap_mm {gap_mm} differs from the Halbach config's gap_mm "
+                             f"{cfg.gap_mm}; give one of them")
+        z_mm = cfg.gap_mm
         source = _HalbachSource(HalbachField(cfg), layout)
         meta["simulation"]["halbach"] = asdict(cfg)
     if str(trajectory) in _profile_names():
@@ -200,8 +216,10 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
                 t, poses = t_all[i0:i1], poses_all[i0:i1]
             v = _readings(source, layout, poses, drawn)
             v += rng.standard_normal(v.shape) * imp.noise_v
-            w.write_batch(t, v, {"x_mm": poses[:, 0], "y_mm": poses[:, 1],
-                                 "theta_rad": poses[:, 2]})
+            ref = {"x_mm": poses[:, 0], "y_mm": poses[:, 1], "theta_rad": poses[:, 2]}
+            if z_mm is not None:
+                ref["z_mm"] = np.full(len(t), z_mm)
+            w.write_batch(t, v, ref)
     return SimResult(str(output), n, duration_s, field)
 
 

@@ -42,11 +42,24 @@ def steps(t, duration, pitch, rate):
     return x, y, np.zeros_like(t)
 
 
+def _approach(t, duration, start, poses):
+    """From the origin to the profile's first pose in the first tenth of the run, then the profile."""
+    u = _smoothstep(t / (0.1 * duration))
+    x, y, th = poses
+    return (np.where(t < 0.1 * duration, u * start[0], x),
+            np.where(t < 0.1 * duration, u * start[1], y),
+            np.where(t < 0.1 * duration, u * start[2], th))
+
+
 def circle(t, duration, pitch, rate):
-    """A circle of radius 0.4 pitch, two turns, with +-5 deg rotation."""
-    w = 2 * np.pi * 2 / duration
-    r = 0.4 * pitch
-    return r * np.cos(w * t) - r, r * np.sin(w * t), np.deg2rad(5.0) * np.sin(0.5 * w * t)
+    """Two turns of a circle of radius 0.5 pitch about (1, 1) pitch with +-5 deg rotation,
+    reached from the origin (so it stays inside a two-pitch calibration raster)."""
+    tc = np.maximum(t - 0.1 * duration, 0.0)
+    w = 2 * np.pi * 2 / (0.9 * duration)
+    r = 0.5 * pitch
+    poses = (pitch + r * np.cos(w * tc), pitch + r * np.sin(w * tc),
+             np.deg2rad(5.0) * np.sin(0.5 * w * tc))
+    return _approach(t, duration, (pitch + r, pitch, 0.0), poses)
 
 
 def fast(t, duration, pitch, rate):
@@ -60,10 +73,13 @@ def fast(t, duration, pitch, rate):
 
 
 def rotation(t, duration, pitch, rate):
-    """Rotation sweeps +-16 deg (Kawato-Kim's range) while the platen wanders in x, y."""
-    u = t / duration
+    """Rotation sweeps +-16 deg (Kawato-Kim's range) while the platen wanders about (1, 1) pitch."""
+    tc = np.maximum(t - 0.1 * duration, 0.0)
+    u = tc / (0.9 * duration)
     th = np.deg2rad(16.0) * np.sin(2 * np.pi * u)
-    return 0.3 * pitch * np.sin(2 * np.pi * 3 * u), 0.2 * pitch * np.sin(2 * np.pi * 2 * u), th
+    poses = (pitch + 0.3 * pitch * np.sin(2 * np.pi * 3 * u),
+             pitch + 0.2 * pitch * np.sin(2 * np.pi * 2 * u), th)
+    return _approach(t, duration, (pitch, pitch, 0.0), poses)
 
 
 def raster(t, duration, pitch, rate):

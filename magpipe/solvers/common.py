@@ -266,9 +266,16 @@ def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_ra
             pose[i] = keep_pose[q, i]
         c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac,
                                   outside, ws)
-        # fold into the pitch nearest the centre
-        pose[0] -= pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
-        pose[1] -= pitch * np.floor((pose[1] - center_y) / pitch + 0.5)
+        # fold into the pitch nearest the centre; a model with residual maps is not
+        # periodic, so refine again where the fold moved the pose
+        sx = pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
+        sy = pitch * np.floor((pose[1] - center_y) / pitch + 0.5)
+        if sx != 0.0 or sy != 0.0:
+            pose[0] -= sx
+            pose[1] -= sy
+            if m[8].shape[2] > 0:
+                c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h,
+                                          jac, outside, ws)
         ref_cost[q] = c
         for i in range(3):
             ref_pose[q, i] = pose[i]
