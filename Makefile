@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench lint clean
+.PHONY: install demo test bench lint clean clean-cache
 
 install: $(STAMP)
 
@@ -13,8 +13,34 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+MP := $(BIN)/magpipe
+SD := sample_data
+H := 1,2,3,4,5,7,9
+
+# The whole pipeline on the bundled Halbach-matrix logs: fit on the calibration raster,
+# calibrate (field maps and a 2D table), then estimate and report held-out runs.
 demo: install
-	$(BIN)/python -m magpipe.demo sample_data out
+	@mkdir -p out
+	$(MP) fit $(SD)/raster.parquet --terms full --harmonics $(H) -o out/model.json
+	$(MP) calibrate --reference $(SD)/raster.parquet --kind field --model out/model.json -o out/model_field.json
+	$(MP) estimate $(SD)/raster.parquet --model out/model.json --dof 3 -o out/raster_nls.parquet
+	$(MP) calibrate out/raster_nls.parquet --reference $(SD)/raster.parquet --cell-mm 2 --fill nearest -o out/caltable.parquet
+	@for s in nls glsdc ekf ukf; do \
+	  echo "$(MP) estimate $(SD)/circle.parquet --model out/model.json --solver $$s --dof 3 -o out/circle_$$s.parquet"; \
+	  $(MP) estimate $(SD)/circle.parquet --model out/model.json --solver $$s --dof 3 -o out/circle_$$s.parquet || exit 1; \
+	done
+	$(MP) estimate $(SD)/circle.parquet --model out/model_field.json --dof 3 -o out/circle_nls_fieldcal.parquet
+	$(MP) estimate $(SD)/circle.parquet --model out/model.json --dof 3 --caltable out/caltable.parquet -o out/circle_nls_lut.parquet
+	$(MP) report out/circle_nls.parquet out/circle_glsdc.parquet out/circle_ekf.parquet out/circle_ukf.parquet \
+	  out/circle_nls_lut.parquet out/circle_nls_fieldcal.parquet --reference $(SD)/circle.parquet \
+	  -o out/report_circle.parquet --json out/summary_circle.json --mcap out/report_circle.mcap --plots out/plots_circle
+	$(MP) fit $(SD)/linear4_raster.parquet --terms auto --harmonics auto -o out/model_linear4.json
+	$(MP) estimate $(SD)/linear4_zigzag.parquet --model out/model_linear4.json --solver ukf -o out/linear4_ukf.parquet
+	$(MP) report out/linear4_ukf.parquet --reference $(SD)/linear4_zigzag.parquet -o out/report_linear4.parquet
+	@echo "demo outputs are in out/ (models, trajectories, reports, MCAP for Foxglove, plots)"
+
+clean-cache:
+	find magpipe -name '*.nbi' -delete -o -name '*.nbc' -delete
 
 test: install
 	$(BIN)/python -m pytest

@@ -180,19 +180,40 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
                 dFx[si, j] += fxj
                 dFy[si, j] += fyj
         else:
+            # all three components in registers (coefficients of unused ones are zero)
+            f0 = f1 = f2 = 0.0
+            x0 = x1 = x2 = 0.0
+            y0 = y1 = y2 = 0.0
+            h1 = hmax + 1
             for t in range(n_terms):
-                ix = terms[t, 0] + terms[t, 1] * (hmax + 1)
-                iy = terms[t, 2] + terms[t, 3] * (hmax + 1)
+                ix = terms[t, 0] + terms[t, 1] * h1
+                iy = terms[t, 2] + terms[t, 3] * h1
                 fx = tx[ix]
                 fy = ty[iy]
                 phi = fx * fy
                 phx = tdx[ix] * fy
                 phy = fx * tdy[iy]
-                for j in range(j0, j1 + 1):
-                    a = coef[si, j, t]
-                    F[si, j] += a * phi
-                    dFx[si, j] += a * phx
-                    dFy[si, j] += a * phy
+                a0 = coef[si, 0, t]
+                a1 = coef[si, 1, t]
+                a2 = coef[si, 2, t]
+                f0 += a0 * phi
+                f1 += a1 * phi
+                f2 += a2 * phi
+                x0 += a0 * phx
+                x1 += a1 * phx
+                x2 += a2 * phx
+                y0 += a0 * phy
+                y1 += a1 * phy
+                y2 += a2 * phy
+            F[si, 0] = f0
+            F[si, 1] = f1
+            F[si, 2] = f2
+            dFx[si, 0] = x0
+            dFx[si, 1] = x1
+            dFx[si, 2] = x2
+            dFy[si, 0] = y0
+            dFy[si, 1] = y1
+            dFy[si, 2] = y2
         outside[si] = 0
         if use_map:
             gu = (px - map_origin[si, 0]) / map_step
@@ -246,8 +267,11 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
 
 @njit(cache=True)
 def workspace(n_sensors, hmax):
-    """Work array for :func:`predict_ws` (one per thread of calls; holds a theta cache)."""
-    return np.zeros((9, max(n_sensors, 4), max(2 * hmax + 2, 8)))
+    """Work array for :func:`predict_ws` (one per thread of calls; holds a theta cache).
+
+    Planes 0-8 are the kernel's; planes 9-11 are scratch for the solvers' small systems.
+    """
+    return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 2, 8)))
 
 
 @njit(cache=True)

@@ -54,7 +54,7 @@ class SolverSettings:
     max_iter: int = 20
     tol_mm: float = 2e-4
     alpha: float = 0.2
-    tol_j: float = 1e-3
+    tol_j: float = 1e-2
     residual_gate: float = 10.0
     max_accel_mm_s2: float = 5e4
     theta_range_rad: float = float(np.deg2rad(20.0))

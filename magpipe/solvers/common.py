@@ -94,6 +94,17 @@ def normal_equations(v, h, jac, inv_var, use, n_dof, huber):
     """
     a = np.zeros((3, 3))
     g = np.zeros(3)
+    cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
+    return cost, a, g
+
+
+@njit(cache=True)
+def normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g):
+    """:func:`normal_equations` into given ``a`` (3, 3) and ``g`` (3,); returns the cost."""
+    for i in range(3):
+        g[i] = 0.0
+        for k in range(3):
+            a[i, k] = 0.0
     cost = 0.0
     for c in range(v.shape[0]):
         if not use[c]:
@@ -108,52 +119,84 @@ def normal_equations(v, h, jac, inv_var, use, n_dof, huber):
         for i in range(n_dof):
             wi = w * jac[c, i]
             g[i] += wi * r
-            for k in range(n_dof):
+            for k in range(i + 1):
                 a[i, k] += wi * jac[c, k]
-    return cost, a, g
+    for i in range(n_dof):
+        for k in range(i):
+            a[k, i] = a[i, k]
+    return cost
+
+
+@njit(cache=True)
+def _pivot_ok(d, scale):
+    return d > 1e-13 * scale and np.isfinite(d)
 
 
 @njit(cache=True)
 def solve_sym(a, b, n, out):
-    """Solve the n x n symmetric positive system a out = b by Cholesky; False if singular."""
-    l = np.zeros((3, 3))
-    for i in range(n):
-        for j in range(i + 1):
-            s = a[i, j]
-            for k in range(j):
-                s -= l[i, k] * l[j, k]
-            if i == j:
-                if s <= 1e-300 * (1.0 + abs(a[i, i])) or not np.isfinite(s):
-                    return False
-                l[i, i] = np.sqrt(s)
-            else:
-                l[i, j] = s / l[j, j]
-    y = np.zeros(3)
-    for i in range(n):
-        s = b[i]
-        for k in range(i):
-            s -= l[i, k] * y[k]
-        y[i] = s / l[i, i]
-    for i in range(n - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, n):
-            s -= l[k, i] * out[k]
-        out[i] = s / l[i, i]
+    """Solve the n x n (n <= 3) symmetric positive system a out = b by Cholesky.
+
+    Returns False where a is not positive definite (to ~1e-13 relative).  No allocation.
+    """
+    d = a[0, 0]
+    if not _pivot_ok(d, abs(a[0, 0])):
+        return False
+    l00 = np.sqrt(d)
+    y0 = b[0] / l00
+    if n == 1:
+        out[0] = y0 / l00
+        return True
+    l10 = a[1, 0] / l00
+    d = a[1, 1] - l10 * l10
+    if not _pivot_ok(d, abs(a[1, 1])):
+        return False
+    l11 = np.sqrt(d)
+    y1 = (b[1] - l10 * y0) / l11
+    if n == 2:
+        out[1] = y1 / l11
+        out[0] = (y0 - l10 * out[1]) / l00
+        return True
+    l20 = a[2, 0] / l00
+    l21 = (a[2, 1] - l20 * l10) / l11
+    d = a[2, 2] - l20 * l20 - l21 * l21
+    if not _pivot_ok(d, abs(a[2, 2])):
+        return False
+    l22 = np.sqrt(d)
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    out[2] = y2 / l22
+    out[1] = (y1 - l21 * out[2]) / l11
+    out[0] = (y0 - l10 * out[1] - l20 * out[2]) / l00
     return True
 
 
 @njit(cache=True)
 def inverse_diag(a, n, out):
-    """Diagonal of the inverse of the symmetric n x n matrix a (0 where singular)."""
-    e = np.zeros(3)
-    col = np.zeros(3)
-    for i in range(n):
-        e[:] = 0.0
-        e[i] = 1.0
-        if solve_sym(a, e, n, col):
-            out[i] = col[i]
-        else:
-            out[i] = np.inf
+    """Diagonal of the inverse of the symmetric n x n (n <= 3) matrix a (inf where singular)."""
+    if n == 1:
+        out[0] = 1.0 / a[0, 0] if a[0, 0] > 0 else np.inf
+        return
+    if n == 2:
+        det = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+        if not _pivot_ok(det, abs(a[0, 0] * a[1, 1])):
+            out[0] = np.inf
+            out[1] = np.inf
+            return
+        out[0] = a[1, 1] / det
+        out[1] = a[0, 0] / det
+        return
+    c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
+    c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
+    c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+    det = a[0, 0] * c00 - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0]) \
+        + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
+    if not _pivot_ok(det, abs(a[0, 0] * a[1, 1] * a[2, 2])):
+        out[0] = np.inf
+        out[1] = np.inf
+        out[2] = np.inf
+        return
+    out[0] = c00 / det
+    out[1] = c11 / det
+    out[2] = c22 / det
 
 
 @njit(cache=True)
@@ -177,14 +220,18 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
     leaves (quadratic in the step: ~ k step^2 with k the fundamental's wavenumber)
     is below it.
     """
-    step = np.zeros(3)
-    trial = np.zeros(3)
+    step = ws[9, 0]
+    trial = ws[9, 1]
+    g = ws[9, 2]
+    g1 = ws[9, 3]
+    a = ws[10]
+    a1 = ws[11]
     lam = 0.0
     k_curv = 2.0 * m[6]
     if not have_h:
         predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                    m[11], h, jac, outside, ws)
-    cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+    cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
     while it < max_iter:
@@ -204,11 +251,13 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
                 smax = s
         predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                 m[11], h, jac, outside, ws)
-        c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+        c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):
             for i in range(3):
                 pose[i] = trial[i]
-            cost, a, g = c1, a1, g1
+            cost = c1
+            a, a1 = a1, a
+            g, g1 = g1, g
             lam = 0.0 if lam < 1e-3 else lam * 0.1
             if smax < tol_mm or (lam == 0.0 and k_curv * smax * smax < tol_mm):
                 converged = True
@@ -217,7 +266,7 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
             lam = 1e-2 if lam == 0.0 else lam * 10.0
             predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                     m[11], h, jac, outside, ws)
-            cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+            cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
             if lam > 1e8 or smax < tol_mm:
                 converged = smax < tol_mm
                 break

@@ -18,7 +18,7 @@ from .common import (
     acquire_ws,
     gauss_newton_core,
     inverse_diag,
-    normal_equations,
+    normal_equations_into,
     select_channels,
     solve_sym,
     weighted_cost,
@@ -42,14 +42,18 @@ CARRY_SIZE = 11
 def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac,
                  outside, ws, have_h=False):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
-    step = np.zeros(3)
+    step = ws[9, 0]
+    trial = ws[9, 1]
+    g = ws[9, 2]
+    g1 = ws[9, 3]
+    a = ws[10]
+    a1 = ws[11]
     if not have_h:
         predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                    m[11], h, jac, outside, ws)
-    cost, a, g = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+    cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
-    trial = np.zeros(3)
     while it < max_iter:
         it += 1
         if not solve_sym(a, g, n_dof, step):
@@ -60,7 +64,7 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
             trial[i] += alpha * step[i]
         predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                 m[11], h, jac, outside, ws)
-        c1, a1, g1 = normal_equations(v, h, jac, inv_var, use, n_dof, huber)
+        c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 > cost:  # J stopped decreasing: keep the previous pose
             predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                     m[11], h, jac, outside, ws)
@@ -69,7 +73,9 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
         done = cost - c1 < tol_j
         for i in range(3):
             pose[i] = trial[i]
-        cost, a, g = c1, a1, g1
+        cost = c1
+        a, a1 = a1, a
+        g, g1 = g1, g
         if done:
             converged = True
             break
@@ -190,8 +196,8 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                 iters += it2
         # checks: residual against the noise, step against the motion
         dof_left = max(n_use - n_dof, 1)
-        _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
-        inverse_diag(a, n_dof, diag)
+        normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
+        inverse_diag(ws[10], n_dof, diag)
         sig = np.sqrt(max(diag[0], 0.0) + max(diag[1], 0.0))
         bad = cost / dof_left > gate
         if lock and not bad:
@@ -216,8 +222,8 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                 ambiguous = amb
             predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                     m[11], h, jac, outside, ws)
-            _, a, _ = normal_equations(v, h, jac, inv_var, use, n_dof, 0.0)
-            inverse_diag(a, n_dof, diag)
+            normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
+            inverse_diag(ws[10], n_dof, diag)
             bad = cost / dof_left > gate
         if acquired:
             flags |= C.F_ACQUIRED
