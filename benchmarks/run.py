@@ -8,7 +8,8 @@ Peers: FilterPy's UnscentedKalmanFilter (MerweScaledSigmaPoints) with the same s
 process model, noise and measurement model as magpipe's ukf; scipy.optimize.least_squares
 called per sample, warm-started, with the analytic Jacobian, against nls and glsdc.  The
 peers call magpipe's compiled field model for h(x), so the ratio measures the solver, not
-the model.  Figures are samples per second on one core; ratios are magpipe / peer.
+the model.  Figures are samples per second of CPU time (time.process_time: one core, and
+steadier than wall time on a busy machine); ratios are magpipe / peer.
 """
 
 from __future__ import annotations
@@ -38,9 +39,9 @@ def _timed(fn, repeat=3):
     best = np.inf
     out = None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best, out
 
 
@@ -51,23 +52,42 @@ def _rmse(x, y, lg, n=None):
     return 1e3 * np.sqrt(np.mean(ex**2)), 1e3 * np.sqrt(np.mean(ey**2))
 
 
+def fast_model(model):
+    """h(x, y, theta) -> (readings (C,), Jacobian (C, 3)) through magpipe's compiled kernel,
+    with the model's arrays built once (what a careful user of the peers would do)."""
+    from magpipe.field.kernels import predict_many
+
+    arrays = model.arrays()
+    c = len(model.channels)
+    pose = np.zeros((1, 3))
+    h = np.empty((1, c))
+    jac = np.empty((1, c, 3))
+    outside = np.zeros((1, len(model.layout.sensors)), dtype=np.int64)
+
+    def f(x, y, th=0.0):
+        pose[0, 0], pose[0, 1], pose[0, 2] = x, y, th
+        predict_many(pose, *arrays, h, jac, outside)
+        return h[0], jac[0]
+
+    return f
+
+
 def scipy_least_squares(lg, model, n):
     """Per-sample scipy least_squares (method 'lm'), warm-started, analytic Jacobian."""
     from scipy.optimize import least_squares
 
     w = 1.0 / np.asarray(model.noise_v)
+    hj = fast_model(model)
     x0 = np.array([lg.reference["x_mm"][0], lg.reference["y_mm"][0]])
     out = np.empty((n, 2))
     for i in range(n):
         v = lg.readings_v[i]
 
         def fun(p, v=v):
-            h, _ = model.predict(p[0], p[1], 0.0)
-            return (h[0] - v) * w
+            return (hj(p[0], p[1])[0] - v) * w
 
         def jac(p):
-            _, j = model.predict(p[0], p[1], 0.0)
-            return j[0, :, :2] * w[:, None]
+            return hj(p[0], p[1])[1][:, :2] * w[:, None]
 
         r = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-10)
         out[i] = x0 = r.x
@@ -85,8 +105,10 @@ def filterpy_ukf(lg, model, n, settings):
     def fx(x, dt):
         return np.array([x[0] + dt * x[2], x[1] + dt * x[3], x[2], x[3]])
 
+    hj = fast_model(model)
+
     def hx(x):
-        return model.predict(x[0], x[1], 0.0)[0][0]
+        return hj(x[0], x[1])[0].copy()
 
     pts = MerweScaledSigmaPoints(4, alpha=settings.ukf_alpha, beta=settings.ukf_beta,
                                  kappa=settings.ukf_kappa)
@@ -119,12 +141,12 @@ def bench_model(label, lg, model, n_mag, n_peer, rows):
             continue
         el, tr = _timed(lambda s=solver: estimate_log(sub, model, s, settings))
         res[solver] = (n_mag / el, _rmse(tr["x_mm"], tr["y_mm"], lg), tr)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     ls = scipy_least_squares(lg, model, n_peer)
-    ls_rate = n_peer / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
+    ls_rate = n_peer / (time.process_time() - t0)
+    t0 = time.process_time()
     fp = filterpy_ukf(lg, model, n_peer, settings)
-    fp_rate = n_peer / (time.perf_counter() - t0)
+    fp_rate = n_peer / (time.process_time() - t0)
     ls_rmse = _rmse(ls[:, 0], ls[:, 1], lg, n_peer)
     fp_rmse = _rmse(fp[:, 0], fp[:, 1], lg, n_peer)
     rows.append((label, "CRLB (rms)", "", "", f"{bound[0]:.2f} / {bound[1]:.2f}", ""))
@@ -144,10 +166,10 @@ def bench_memory(tmp):
     import subprocess
 
     log = Path(tmp) / "big.parquet"
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     simulate("kawato3", log, trajectory="zigzag", duration_s=5000, rate_hz=10_000, seed=9,
              batch_samples=1_000_000)
-    print(f"  wrote 50M-sample log in {time.perf_counter() - t0:.0f} s "
+    print(f"  wrote 50M-sample log in {time.process_time() - t0:.0f} s "
           f"({log.stat().st_size / 1e9:.2f} GB)", file=sys.stderr)
     model = Path(tmp) / "m.json"
     fit_log(read_log_head(log), "separable", (1, 5)).model.save(model)

@@ -9,6 +9,8 @@ import importlib
 
 __version__ = "0.1.0"
 
+# One name per step; none shares its name with a submodule (importing ``magpipe.fit``
+# would otherwise replace the function ``magpipe.fit`` by the module).
 _API = {
     "MagpipeError": "errors",
     "InputError": "errors",
@@ -21,29 +23,33 @@ _API = {
     "write_log": "io.log",
     "FieldModel": "field.model",
     "load_model": "field.model",
-    "ingest": "ingest",
-    "simulate": "simulate",
+    "ingest_file": ("ingest", "ingest"),
+    "simulate_log": ("simulate", "simulate"),
     "Imperfections": "simulate",
-    "fit": "fit",
     "fit_log": "fit",
-    "estimate": "estimate",
+    "SolverSettings": "solvers.base",
     "estimate_log": "estimate",
-    "unwrap": "unwrap",
-    "crlb": "crlb",
-    "calibrate": "calibrate",
+    "estimate_file": ("estimate", "estimate"),
+    "unwrap_phase": "unwrap",
+    "unwrap_file": ("unwrap", "unwrap"),
+    "crlb_std": "crlb",
+    "rms_bound": "crlb",
+    "build_lut": "calibrate",
     "apply_cal": "calibrate",
-    "report": "report",
-    "layout_check": "layout_check",
+    "fit_field_map": "fieldmap",
+    "make_report": ("report", "report"),
+    "check_layout": ("layout_check", "layout_check"),
 }
 
 __all__ = sorted(_API) + ["__version__"]
 
 
 def __getattr__(name):
-    mod = _API.get(name)
-    if mod is None:
+    where = _API.get(name)
+    if where is None:
         raise AttributeError(f"module 'magpipe' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    mod, attr = where if isinstance(where, tuple) else (where, name)
+    value = getattr(importlib.import_module(f".{mod}", __name__), attr)
     globals()[name] = value
     return value
 

@@ -183,3 +183,4 @@ def fit(log, output, harmonics, basis, gap_mm):
 
 from . import cli_estimate  # noqa: E402,F401
 from . import cli_report  # noqa: E402,F401
+from . import cli_calibrate  # noqa: E402,F401

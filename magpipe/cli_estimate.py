@@ -57,13 +57,16 @@ def _progress_bar(quiet, label):
 @click.option("--gap-mm", type=float, default=None, help="Air gap to evaluate the model at.")
 @click.option("--caltable", type=click.Path(dir_okay=False), default=None,
               help="Calibration table to apply to the estimate.")
+@click.option("--caltable-outside", type=click.Choice(["invalid", "clamp"]), default=None,
+              help="Policy beyond the table's edges (default: the table's own).")
+@click.option("--force", is_flag=True, help="Apply a table built for another model or layout.")
 @click.option("--batch-rows", default=1_000_000, show_default=True, help="Rows per streamed batch.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="Trajectory Parquet to write.")
 def estimate(log, model_path, solver, dof, theta_rad, start_x_mm, start_y_mm, alpha, accel_std,
              ukf_alpha, ukf_beta, ukf_kappa, estimate_amplitude, huber, noise_mv, gap_mm,
-             caltable, batch_rows, quiet, output):
+             caltable, caltable_outside, force, batch_rows, quiet, output):
     """Estimate the trajectory of a log with a solver (absolute, periods counted)."""
     from .estimate import estimate as run
     from .solvers.base import SolverSettings
@@ -76,7 +79,8 @@ def estimate(log, model_path, solver, dof, theta_rad, start_x_mm, start_y_mm, al
     try:
         res = run(log, model_path, output, solver, settings,
                   noise_v=None if noise_mv is None else noise_mv * 1e-3, gap_mm=gap_mm,
-                  caltable=caltable, progress=progress, batch_rows=batch_rows)
+                  caltable=caltable, caltable_outside=caltable_outside, force=force,
+                  progress=progress, batch_rows=batch_rows)
     finally:
         if close:
             close()

@@ -143,6 +143,7 @@ def _columns(t, out, pitch, zero_x, zero_y, amp):
 
 def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total,
          caltable=None):
+    fingerprint = model_fingerprint(model)  # of the model as given, before noise or gap
     model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
     arrays = model.arrays()
     lay = model.layout
@@ -172,7 +173,7 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         "settings": settings.to_dict(),
         "model": {"basis": model.basis, "harmonics": list(model.harmonics),
                   "gap_mm": model.gap_mm, "source": model.fit_info.get("source"),
-                  "fingerprint": model_fingerprint(model),
+                  "fingerprint": fingerprint,
                   "residual_map": model.residual_map is not None},
         "noise_v": dict(zip(lay.channels, map(float, model.noise_v), strict=True)),
         "layout": lay.to_dict(),
@@ -196,7 +197,8 @@ def model_fingerprint(model):
     import json
 
     doc = model.to_dict()
-    doc.pop("fit", None)
+    for key in ("fit", "noise_v"):  # statistics, not the field: a new noise is the same model
+        doc.pop(key, None)
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -228,11 +230,14 @@ def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_m
 
 
 def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise_v=None,
-             gap_mm=None, caltable=None, progress=None, batch_rows=1_000_000):
+             gap_mm=None, caltable=None, caltable_outside=None, force=False, progress=None,
+             batch_rows=1_000_000):
     """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
 
     ``caltable`` (path) applies a calibration table to the estimate (see
-    :func:`magpipe.calibrate.apply_cal`).  ``progress(n_done, n_total)`` is called per batch.
+    :func:`magpipe.calibrate.apply_cal`), with its outside policy unless
+    ``caltable_outside`` (``invalid`` or ``clamp``) is given; ``force`` applies a table
+    built for another model or layout.  ``progress(n_done, n_total)`` is called per batch.
     Returns an :class:`EstimateResult`.
     """
     import pyarrow.parquet as pq
@@ -252,7 +257,7 @@ def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise
     if caltable is not None:
         from .calibrate import load_caltable
 
-        cal = load_caltable(caltable)
+        cal = load_caltable(caltable, outside=caltable_outside, force=force)
         cal.check_compatible(model, caltable)
 
     def all_batches():

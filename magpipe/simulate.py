@@ -91,7 +91,12 @@ class _FourierSource:
         self.k = 2 * np.pi / model.pitch_mm
 
     def world_field_v(self, si, px, py):
-        return basis_matrix(self.terms, self.k, px, py) @ self.model.coef[si].T
+        f = basis_matrix(self.terms, self.k, px, py) @ self.model.coef[si].T
+        if self.model.residual_map is not None:  # a truth with a non-periodic distortion
+            from .fieldmap import residual_field_v
+
+            f = f + residual_field_v(self.model.residual_map, si, px, py)[0]
+        return f
 
 
 class _HalbachSource:

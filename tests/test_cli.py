@@ -84,3 +84,13 @@ def test_damaged_log_gives_one_line(run, tmp_path):
     assert r.stderr.startswith(f"Error: {bad}: not a readable Parquet file")
     assert r.stderr.count("\n") == 1
     assert not (tmp_path / "m.json").exists()
+
+
+def test_every_public_name_resolves():
+    import magpipe
+
+    for name in magpipe.__all__:
+        assert getattr(magpipe, name) is not None, name
+    import magpipe.fit  # noqa: F401  a submodule import must not shadow an API name
+
+    assert callable(magpipe.fit_log)

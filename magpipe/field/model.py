@@ -178,6 +178,10 @@ class FieldModel:
         """Return the model at another air gap: each term decays as exp(-|k_mn| dz) (Laplace)."""
         if gap_mm is None or float(gap_mm) == self.gap_mm:
             return self
+        if self.residual_map is not None:
+            raise ModelError(f"this model's residual maps were calibrated at a {self.gap_mm} mm "
+                             f"gap and do not move to {gap_mm} mm; calibrate at that gap, or use "
+                             "the model without maps")
         k = 2.0 * np.pi / self.pitch_mm
         t = self.terms
         decay = np.exp(-k * np.hypot(t[:, 0], t[:, 2]) * (float(gap_mm) - self.gap_mm))
@@ -256,24 +260,35 @@ class FieldModel:
                 coef[si, j] = vals
         offset = _per_channel(doc, "offset_v", lay, path)
         noise = _per_channel(doc, "noise_v", lay, path)
-        rmap = None
-        if doc.get("residual_map"):
-            rd = doc["residual_map"]
-            origin = np.zeros((len(lay.sensors), 2))
-            grids = []
-            for si, s in enumerate(lay.sensors):
-                e = rd["sensors"][s.id]
-                origin[si] = e["origin_mm"]
-                g = np.zeros((3,) + np.shape(next(iter(e["coef_v"].values()))))
-                for j in _world_components(s.axes):
-                    g[j] = e["coef_v"][AXES[j]]
-                grids.append(g)
-            if len({g.shape for g in grids}) != 1:
-                raise FormatError("residual_map: sensors' grids differ in shape", path=path)
-            rmap = ResidualMap(float(rd["step_mm"]), origin, np.stack(grids), rd.get("info", {}))
+        try:
+            rmap = _residual_map(doc, lay, path)
+        except (KeyError, StopIteration, TypeError, ValueError) as exc:
+            if isinstance(exc, FormatError):
+                raise
+            raise FormatError(f"residual_map: damaged ({type(exc).__name__}: {exc})",
+                              path=path) from None
         return cls(layout=lay, basis=basis, harmonics=harmonics, coef=coef, offset_v=offset,
                    noise_v=noise, gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
                    fit_info=doc.get("fit", {}), residual_map=rmap)
+
+
+def _residual_map(doc, lay, path):
+    """The ResidualMap in a model document, or None."""
+    rd = doc.get("residual_map")
+    if not rd:
+        return None
+    origin = np.zeros((len(lay.sensors), 2))
+    grids = []
+    for si, s in enumerate(lay.sensors):
+        e = rd["sensors"][s.id]
+        origin[si] = e["origin_mm"]
+        g = np.zeros((3,) + np.shape(next(iter(e["coef_v"].values()))))
+        for j in _world_components(s.axes):
+            g[j] = e["coef_v"][AXES[j]]
+        grids.append(g)
+    if len({g.shape for g in grids}) != 1:
+        raise FormatError("residual_map: sensors' grids differ in shape", path=path)
+    return ResidualMap(float(rd["step_mm"]), origin, np.stack(grids), rd.get("info", {}))
 
 
 def _dense_form(terms, coef, harmonics):

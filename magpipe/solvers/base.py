@@ -34,6 +34,7 @@ class SolverSettings:
     tol_j : GLSDC: stop when the cost J falls by less than this (chi-square units)
     residual_gate : a sample whose cost per degree of freedom exceeds this is re-acquired
     max_accel_mm_s2 : motion limit of the step check (nls, glsdc)
+    max_speed_mm_s : speed limit of the step check while no velocity is known yet
     theta_range_rad : half-range of theta searched by global acquisition (dof 3)
     acq_grid : grid points per pitch axis of global acquisition
     accel_std_mm_s2 : process noise of the constant-velocity model (ekf, ukf)
@@ -57,6 +58,7 @@ class SolverSettings:
     tol_j: float = 1e-2
     residual_gate: float = 10.0
     max_accel_mm_s2: float = 5e4
+    max_speed_mm_s: float = 5000.0
     theta_range_rad: float = float(np.deg2rad(20.0))
     acq_grid: int = 16
     accel_std_mm_s2: float = 2000.0
@@ -90,6 +92,7 @@ class SolverSettings:
         s[C.S_TOL_J] = self.tol_j
         s[C.S_RES_GATE] = self.residual_gate
         s[C.S_MAX_STEP_MM] = self.max_accel_mm_s2
+        s[C.S_MAX_SPEED] = self.max_speed_mm_s
         s[C.S_START_X] = layout.zero_x_mm if self.start_x_mm is None else self.start_x_mm
         s[C.S_START_Y] = layout.zero_y_mm if self.start_y_mm is None else self.start_y_mm
         s[C.S_THETA_RANGE] = self.theta_range_rad

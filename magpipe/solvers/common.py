@@ -36,7 +36,8 @@ S_TOL_J = 20
 S_LOST_SAMPLES = 21
 S_ANG_ACCEL_STD = 22
 S_AMP_STD = 23
-N_SETTINGS = 24
+S_MAX_SPEED = 24
+N_SETTINGS = 25
 
 # output columns
 O_X = 0
@@ -61,6 +62,7 @@ F_PREDICTED = 4  # too few channels: pose propagated, not measured
 F_OUTSIDE_MAP = 8  # a sensor lay outside its residual map
 F_PERIOD_UNCERTAIN = 16  # the period count across a gap may be off
 F_REJECTED = 32  # a channel's reading was rejected as an outlier
+F_OUTSIDE_TABLE = 64  # a calibration table could not correct this sample (outside or empty cell)
 
 # event counters (int64 array)
 E_REACQUIRED = 0

@@ -160,6 +160,7 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
             pred[2] = st[C.S_THETA_FIXED]
         acquired = False
         ambiguous = False
+        jumped = False
         n_rej = 0
         if lock:
             for q in range(3):
@@ -200,11 +201,14 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
         inverse_diag(ws[10], n_dof, diag)
         sig = np.sqrt(max(diag[0], 0.0) + max(diag[1], 0.0))
         bad = cost / dof_left > gate
-        if lock and not bad:
+        limit = 0.0
+        if lock:
             dt_last = t[i] - carry[K_T]
             limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) \
                 + 8.0 * sig + 1e-3
-            if np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
+            if carry[K_NPREV] < 2:  # no velocity known yet: any speed up to the limit
+                limit += st[C.S_MAX_SPEED] * dt_last
+            if not bad and np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
                 bad = True
         if bad and lock:
             # re-acquire around the prediction and keep whichever explains the readings best
@@ -220,6 +224,7 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                     pose[q] = alt[q]
                 cost = c_alt
                 ambiguous = amb
+                jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
             predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
                     m[11], h, jac, outside, ws)
             normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
@@ -264,6 +269,6 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
         carry[K_TP] = carry[K_T]
         carry[K_T] = t[i]
         # a pose re-acquired away from the prediction gives no velocity
-        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not acquired) else 1.0
+        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not jumped) else 1.0
         carry[K_LOCK] = 1.0
         carry[K_GAP] = 0.0

@@ -1,0 +1,505 @@
+"""Field-map calibration: per-sensor residual maps of the field on top of the Fourier model.
+
+On a real magnet matrix the model error comes from the magnets themselves, so it
+belongs to the field, not to the pose.  For each sensor, the readings of a
+calibration run (with a reference) minus the model's prediction at the reference
+pose are fitted by a smooth map of the sensor's *world* field components over the
+world positions it swept: a uniform cubic B-spline grid (step ``step_mm``) per
+component, with the body-frame rotation of two-axis readings handled as in
+:mod:`magpipe.fit` (an x channel reads ``cos(th) Mx + sin(th) My``, a y channel
+``-sin(th) Mx + cos(th) My``, a z channel ``Mz``).
+
+The fit is a sparse linear least-squares problem, regularized by a curvature
+penalty (second differences along X and Y plus the mixed difference) of weight
+``smooth`` times the mean data weight per coefficient; ``smooth="auto"`` picks it
+per sensor by the residual of every 5th sample held out.  Solved on the normal
+equations (``scipy.sparse``; preconditioned conjugate gradients, ``spsolve`` as the
+fallback); the data go through in batches (three passes: extent, coverage, normal
+equations), so memory stays bounded.  The log's ``z_mm``, if any, is not used: the
+map holds at the model's gap.
+
+Never extrapolated: each sensor's grid covers only a rectangle of cells
+(``step_mm`` square) that each hold at least ``min_count`` of its samples.  The
+model format stores one grid shape for all sensors, so the rectangle is the
+largest size that fits inside every sensor's covered cells, placed per sensor.  A
+sensor outside its rectangle gets no correction and the solvers flag the sample
+(``F_OUTSIDE_MAP``).  Evaluation follows :mod:`magpipe.field.kernels`:
+``gu = (px - origin) / step``, ``iu = floor(gu)``, coefficients ``iu .. iu+3`` with
+the uniform cubic B-spline weights of ``gu - iu``; inside iff ``0 <= iu`` and
+``iu + 3 < G``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .errors import InputError, ModelError
+from .field.basis import sensor_world_xy
+from .field.model import FieldModel, ResidualMap, _world_components, load_model
+from .io.log import Log, iter_log
+
+__all__ = ["FieldCalResult", "fit_field_map", "calibrate_field", "residual_field_v",
+           "bspline3_weights", "DEFAULT_STEP_MM", "SMOOTH_CANDIDATES"]
+
+DEFAULT_STEP_MM = 2.0
+SMOOTH_CANDIDATES = (1e-3, 1e-2, 1e-1, 1.0)
+SMOOTH_RANGE = (1e-7, 1e3)  # auto goes past the candidates' ends up to these
+DEFAULT_MIN_COUNT = 2
+_CLOSE = 1  # cells of the closing that bridges gaps between raster lines
+_HOLDOUT = 5  # sample i is held out (for choosing the smoothing) when i % 5 == 2
+_BATCH = 200_000
+
+
+@dataclass
+class FieldCalResult:
+    """What :func:`fit_field_map` gives back: the calibrated model and the map's statistics.
+
+    Attributes
+    ----------
+    model : FieldModel, the input model with ``residual_map`` and ``noise_v`` replaced
+    info : dict, the map's statistics (also in ``model.residual_map.info``)
+    output : str or None, where the model was written
+    """
+
+    model: FieldModel
+    info: dict
+    output: str | None = None
+
+    def summary(self):
+        inf = self.info
+        lines = [f"field map: cubic B-spline, step {inf['step_mm']:g} mm, grid "
+                 f"{inf['grid_shape'][0]} x {inf['grid_shape'][1]} per sensor, "
+                 f"{inf['n_samples']} samples" + (f" -> {self.output}" if self.output else "")]
+        for sid, m in inf["mapped_mm"].items():
+            lines.append(f"  sensor {sid}: mapped x {m['x'][0]:.1f}..{m['x'][1]:.1f} mm, "
+                         f"y {m['y'][0]:.1f}..{m['y'][1]:.1f} mm, smooth "
+                         f"{inf['smooth'][sid]:g}, {inf['outside_samples'][sid]} samples "
+                         "outside the map")
+        lines.append("residual rms per channel (before -> after): " + ", ".join(
+            f"{ch} {1e3 * b:.3f} -> {1e3 * inf['residual_rms_after_v'][ch]:.3f} mV"
+            for ch, b in inf["residual_rms_before_v"].items()))
+        return "\n".join(lines)
+
+
+def bspline3_weights(u):
+    """Uniform cubic B-spline weights (N, 4) at fractional offsets u (N,) in [0, 1)."""
+    u = np.asarray(u, float)
+    u2, u3 = u * u, u * u * u
+    return np.stack([(1 - 3 * u + 3 * u2 - u3) / 6, (4 - 6 * u2 + 3 * u3) / 6,
+                     (1 + 3 * u + 3 * u2 - 3 * u3) / 6, u3 / 6], axis=-1)
+
+
+def _cells(px_mm, py_mm, origin_mm, step_mm, shape):
+    """Spline cell (iu, iv), offsets (u, v) and the inside mask of world points in one grid."""
+    gu = (np.asarray(px_mm, float) - origin_mm[0]) / step_mm
+    gv = (np.asarray(py_mm, float) - origin_mm[1]) / step_mm
+    with np.errstate(invalid="ignore"):
+        iu, iv = np.floor(gu), np.floor(gv)
+        inside = (iu >= 0) & (iv >= 0) & (iu + 3 < shape[0]) & (iv + 3 < shape[1])
+    iu = np.where(inside, iu, 0).astype(np.int64)
+    iv = np.where(inside, iv, 0).astype(np.int64)
+    return iu, iv, gu - iu, gv - iv, inside
+
+
+def residual_field_v(rmap, sensor_index, px_mm, py_mm):
+    """World field (N, 3) in V of one sensor's residual map at world points, and inside (N,).
+
+    Zero where a point lies outside the map (as the kernels do: no correction there).
+    The numpy twin of the map part of :func:`magpipe.field.kernels.predict`.
+    """
+    coef = np.asarray(rmap.coef[sensor_index], float)  # (3, Gx, Gy)
+    iu, iv, u, v, inside = _cells(px_mm, py_mm, np.asarray(rmap.origin_mm)[sensor_index],
+                                  float(rmap.step_mm), coef.shape[1:])
+    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    out = np.zeros((len(iu), 3))
+    for a in range(4):
+        for b in range(4):
+            w = wu[:, a] * wv[:, b]
+            out += coef[:, iu + a, iv + b].T * w[:, None]
+    out[~inside] = 0.0
+    return out, inside
+
+
+def _batches(source, batch_rows=_BATCH):
+    if isinstance(source, Log):
+        for i in range(0, len(source), batch_rows):
+            yield source.slice(slice(i, i + batch_rows))
+    else:
+        yield from iter_log(source, batch_rows)
+
+
+def _poses(lg, path):
+    if not lg.has_reference:
+        raise InputError("field calibration needs reference columns x_mm and y_mm (from an "
+                         "interferometer, an encoder or the simulator's truth)", path=path)
+    poses = lg.ref_pose()
+    return poses, np.all(np.isfinite(poses), axis=1)
+
+
+def _penalty(gx, gy, n_comp):
+    """Curvature penalty (sparse, interleaved components): D2x'D2x + D2y'D2y + 2 Dxy'Dxy."""
+    import scipy.sparse as sp
+
+    def d(n, order):
+        return sp.diags([[1.0, -1.0], [1.0, -2.0, 1.0]][order - 1], list(range(order + 1)),
+                        shape=(max(n - order, 0), n))
+
+    ix, iy = sp.identity(gx), sp.identity(gy)
+    d2x, d2y = sp.kron(d(gx, 2), iy), sp.kron(ix, d(gy, 2))
+    dxy = sp.kron(d(gx, 1), d(gy, 1))
+    p = d2x.T @ d2x + d2y.T @ d2y + 2.0 * (dxy.T @ dxy)
+    return sp.kron(p, sp.identity(n_comp)).tocsc()
+
+
+def _design(px, py, th, origin, step, shape, comps, axis):
+    """Sparse rows (n, Gx*Gy*n_comp) of one channel: the map's coefficients -> the reading."""
+    import scipy.sparse as sp
+
+    iu, iv, u, v, _ = _cells(px, py, origin, step, shape)
+    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    n, n_comp = len(px), len(comps)
+    w16 = (wu[:, :, None] * wv[:, None, :]).reshape(n, 16)
+    a = np.repeat(np.arange(4), 4)
+    b = np.tile(np.arange(4), 4)
+    node = (iu[:, None] + a) * shape[1] + (iv[:, None] + b)  # (n, 16)
+    c, s = np.cos(th), np.sin(th)
+    data, cols = [], []
+    for ci, j in enumerate(comps):
+        if axis == "x":
+            f = c if j == 0 else (s if j == 1 else None)
+        elif axis == "y":
+            f = -s if j == 0 else (c if j == 1 else None)
+        else:
+            f = 1.0 if j == 2 else None
+        if f is None:
+            continue
+        data.append(w16 * np.reshape(f, (-1, 1)) if np.ndim(f) else w16)
+        cols.append(node * n_comp + ci)
+    data = np.concatenate(data, axis=1)
+    cols = np.concatenate(cols, axis=1)
+    rows = np.repeat(np.arange(n), data.shape[1])
+    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())),
+                         shape=(n, shape[0] * shape[1] * n_comp))
+
+
+def _covered(counts, min_count):
+    """Cells (nx, ny) counted as swept: at least min_count samples, gaps of up to two cells
+    between swept cells bridged (a morphological closing), never grown outwards."""
+    from scipy.ndimage import binary_closing
+
+    m = np.pad(counts >= min_count, _CLOSE + 1)
+    m = binary_closing(m, structure=np.ones((3, 3), bool), iterations=_CLOSE)
+    return m[_CLOSE + 1: -_CLOSE - 1, _CLOSE + 1: -_CLOSE - 1]
+
+
+def _largest_common_rectangle(masks):
+    """Largest (W, H) (by area) such that every mask (nx, ny) holds an all-True W x H block."""
+    sats = [np.pad(np.cumsum(np.cumsum(m.astype(np.int64), 0), 1), ((1, 0), (1, 0)))
+            for m in masks]
+
+    def fits(w, h):
+        for sat, m in zip(sats, masks, strict=True):
+            if w > m.shape[0] or h > m.shape[1]:
+                return False
+            tot = sat[w:, h:] - sat[:-w, h:] - sat[w:, :-h] + sat[:-w, :-h]
+            if not np.any(tot == w * h):
+                return False
+        return True
+
+    # the largest fitting h falls as w grows: walk w up and h down, O(nx + ny) checks
+    best = (0, 0)
+    h = min(m.shape[1] for m in masks)
+    for w in range(1, min(m.shape[0] for m in masks) + 1):
+        while h > 0 and not fits(w, h):
+            h -= 1
+        if h == 0:
+            break
+        if w * h > best[0] * best[1]:
+            best = (w, h)
+    return best
+
+
+def _place(mask, counts, w, h):
+    """Start cell (i, j) of the all-True w x h block of mask holding the most samples."""
+    sat = np.pad(np.cumsum(np.cumsum(mask.astype(np.int64), 0), 1), ((1, 0), (1, 0)))
+    cs = np.pad(np.cumsum(np.cumsum(counts, 0), 1), ((1, 0), (1, 0)))
+    full = (sat[w:, h:] - sat[:-w, h:] - sat[w:, :-h] + sat[:-w, :-h]) == w * h
+    tot = cs[w:, h:] - cs[:-w, h:] - cs[w:, :-h] + cs[:-w, :-h]
+    i, j = np.unravel_index(np.argmax(np.where(full, tot, -1)), full.shape)
+    return int(i), int(j)
+
+
+class _Normal:
+    """Accumulated normal equations of one channel, for the training and held-out rows."""
+
+    def __init__(self):
+        self.n = [None, None]  # A'A
+        self.b = [None, None]  # A'r
+        self.rr = [0.0, 0.0]  # r'r
+        self.count = [0, 0]
+
+    def add(self, a, r, fold):
+        ata, atr = (a.T @ a).tocsc(), a.T @ r
+        self.n[fold] = ata if self.n[fold] is None else self.n[fold] + ata
+        self.b[fold] = atr if self.b[fold] is None else self.b[fold] + atr
+        self.rr[fold] += float(r @ r)
+        self.count[fold] += len(r)
+
+    def ss(self, c, folds=(0, 1)):
+        """Residual sum of squares of coefficients c over the given folds."""
+        out = 0.0
+        for f in folds:
+            if self.n[f] is not None:
+                out += self.rr[f] - 2.0 * float(c @ self.b[f]) + float(c @ (self.n[f] @ c))
+        return max(out, 0.0)
+
+    def total(self, folds, w):
+        """(w A'A, w A'r) summed over folds (None when no rows)."""
+        mats = [(self.n[f], self.b[f]) for f in folds if self.n[f] is not None]
+        if not mats:
+            return None, None
+        m_sum, b_sum = mats[0]
+        for m, b in mats[1:]:
+            m_sum, b_sum = m_sum + m, b_sum + b
+        return w * m_sum, w * b_sum
+
+
+def _solve(sensor_nes, weights, penalty, smooth, folds, n_coef, x0=None):
+    """Coefficients minimizing the weighted residual plus the curvature penalty.
+
+    Conjugate gradients on the normal equations (Jacobi preconditioner): memory stays at
+    the matrix's nonzeros for grids of a few hundred knots a side, where a sparse LU
+    fills in badly; a direct solve is the fallback should CG not converge.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import cg, spsolve
+
+    a = sp.csr_matrix((n_coef, n_coef))
+    b = np.zeros(n_coef)
+    for ne, w in zip(sensor_nes, weights, strict=True):
+        m, v = ne.total(folds, w)
+        if m is not None:
+            a = a + m
+            b = b + v
+    diag = a.diagonal()
+    lam = smooth * max(float(diag.mean()), 1e-300)
+    mat = (a + lam * penalty).tocsr()
+    d = mat.diagonal()
+    pre = sp.diags(np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 1.0))
+    x, info = cg(mat, b, x0=x0, rtol=1e-10, atol=0.0, M=pre, maxiter=max(1000, 10 * n_coef))
+    if info != 0:
+        x = spsolve(mat.tocsc(), b, permc_spec="MMD_AT_PLUS_A")
+    return x
+
+
+def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
+                  min_count=DEFAULT_MIN_COUNT, path=None, model_path=None):
+    """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
+
+    Parameters
+    ----------
+    source : Log or path of a log with reference columns x_mm, y_mm (theta_rad)
+    model : FieldModel or path; an existing residual map is replaced, not refined
+    step_mm : float, the spline's knot spacing, mm
+    smooth : float or ``"auto"``: curvature weight relative to the mean data weight per
+        coefficient; ``auto`` tries :data:`SMOOTH_CANDIDATES` per sensor (and further decades
+        up to :data:`SMOOTH_RANGE` while the best is at an end) and keeps the one with the
+        smallest held-out residual (every 5th sample held out)
+    min_count : int, fewest samples of a sensor in a ``step_mm`` cell for it to be mapped
+    """
+    from .estimate import check_model_fits_log, model_fingerprint
+
+    path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
+    model_path = model_path if model_path is not None else "<model>"
+    base = replace(load_model(model), residual_map=None)
+    step = float(step_mm)
+    if not np.isfinite(step) or step <= 0:
+        raise InputError(f"map step must be a positive number of mm; got {step_mm}")
+    if smooth != "auto":
+        smooth = float(smooth)
+        if not np.isfinite(smooth) or smooth <= 0:  # unregularized fine maps go unstable
+            raise InputError(f"smooth must be a positive number or auto; got {smooth}")
+    if int(min_count) < 1:
+        raise InputError(f"min count must be at least 1; got {min_count}")
+    lay = base.layout
+    sensors = lay.sensors
+    n_s = len(sensors)
+
+    # pass 1: the world extent each sensor swept
+    lo = np.full((n_s, 2), np.inf)
+    hi = np.full((n_s, 2), -np.inf)
+    n_rows = 0
+    for lg in _batches(source):
+        if n_rows == 0:
+            check_model_fits_log(base, lg.layout, path, model_path)
+        poses, ok = _poses(lg, path)
+        n_rows += len(lg)
+        for si, s in enumerate(sensors):
+            pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
+            if len(pw):
+                lo[si] = np.minimum(lo[si], pw.min(0))
+                hi[si] = np.maximum(hi[si], pw.max(0))
+    if n_rows == 0:
+        raise InputError("the log has no samples", path=path)
+    if not np.all(np.isfinite(lo)):
+        raise InputError("the log has no sample with a finite reference pose", path=path)
+
+    # pass 2: samples per cell (cells aligned to multiples of the step in world X, Y)
+    c0 = np.floor(lo / step).astype(np.int64)
+    ncell = np.floor(hi / step).astype(np.int64) - c0 + 1
+    counts = [np.zeros(tuple(ncell[si]), dtype=np.int64) for si in range(n_s)]
+    for lg in _batches(source):
+        poses, ok = _poses(lg, path)
+        for si, s in enumerate(sensors):
+            pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
+            ij = np.floor(pw / step).astype(np.int64) - c0[si]
+            np.add.at(counts[si], (ij[:, 0], ij[:, 1]), 1)
+    masks = [_covered(c, int(min_count)) for c in counts]
+    w, h = _largest_common_rectangle(masks)
+    if w < 1 or h < 1:
+        raise ModelError(f"no {step:g} mm cell holds {min_count} samples of every sensor: the "
+                         "run is too sparse for a field map at this step", path=path)
+    shape = (w + 3, h + 3)
+    origin = np.zeros((n_s, 2))
+    for si in range(n_s):
+        i, j = _place(masks[si], counts[si], w, h)
+        origin[si] = (c0[si] + np.array([i, j])) * step
+
+    # pass 3: normal equations per channel, training and held-out rows
+    comps = [_world_components(s.axes) for s in sensors]
+    nes = [[_Normal() for _ in s.axes] for s in sensors]
+    before_ss = np.zeros(len(lay.channels))
+    before_n = np.zeros(len(lay.channels), dtype=np.int64)
+    outside = np.zeros(n_s, dtype=np.int64)
+    used = np.zeros(n_s, dtype=np.int64)
+    row0 = 0
+    for lg in _batches(source):
+        poses, ok = _poses(lg, path)
+        idx = np.arange(row0, row0 + len(lg))
+        row0 += len(lg)
+        poses, idx, readings = poses[ok], idx[ok], lg.readings_v[ok]
+        if not len(poses):
+            continue
+        pred, _ = base.predict(poses[:, 0], poses[:, 1], poses[:, 2])
+        resid = readings - pred
+        held = idx % _HOLDOUT == 2
+        col = 0
+        for si, s in enumerate(sensors):
+            pw = sensor_world_xy(poses, s.x_mm, s.y_mm)
+            *_, inside = _cells(pw[:, 0], pw[:, 1], origin[si], step, shape)
+            outside[si] += int((~inside).sum())
+            used[si] += int(inside.sum())
+            for ai, axis in enumerate(s.axes):
+                r = resid[:, col + ai]
+                for fold in (0, 1):
+                    sel = inside & np.isfinite(r) & (held == bool(fold))
+                    if not sel.any():
+                        continue
+                    a = _design(pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape,
+                                comps[si], axis)
+                    nes[si][ai].add(a, r[sel], fold)
+                    before_ss[col + ai] += float(r[sel] @ r[sel])
+                    before_n[col + ai] += int(sel.sum())
+            col += len(s.axes)
+
+    # solve per sensor, the smoothing chosen by held-out residual
+    weights = 1.0 / np.asarray(base.noise_v, float) ** 2
+    coef = np.zeros((n_s, 3, shape[0], shape[1]))
+    after_ss = np.zeros(len(lay.channels))
+    holdout_rms = {}
+    chosen, tried = {}, {}
+    col = 0
+    for si, s in enumerate(sensors):
+        n_ax, n_comp = len(s.axes), len(comps[si])
+        n_coef = shape[0] * shape[1] * n_comp
+        if any(ne.count[0] + ne.count[1] == 0 for ne in nes[si]):
+            raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
+        pen = _penalty(shape[0], shape[1], n_comp)
+        wts = weights[col: col + n_ax]
+        if smooth == "auto":
+            n_ho = sum(ne.count[1] for ne in nes[si])
+            trial = {}
+
+            def held_out(cand, x0, nes_s=nes[si], wts=wts, pen=pen, n_coef=n_coef, n_ho=n_ho):
+                c = _solve(nes_s, wts, pen, cand, (0,), n_coef, x0=x0)
+                ss = sum(wt * ne.ss(c, (1,)) for ne, wt in zip(nes_s, wts, strict=True))
+                return float(np.sqrt(ss / max(n_ho, 1) / np.mean(wts))), c
+
+            c = None
+            for cand in sorted(SMOOTH_CANDIDATES, reverse=True):  # smooth to rough: warm starts
+                trial[cand] = held_out(cand, c)
+                c = trial[cand][1]
+            # the best at an end of the range: carry on past it, a decade at a time
+            while True:
+                best = min(trial, key=lambda k: trial[k][0])
+                s_lo, s_hi = min(trial), max(trial)
+                if best == s_lo and s_lo / 10 >= SMOOTH_RANGE[0]:
+                    trial[s_lo / 10] = held_out(s_lo / 10, trial[s_lo][1])
+                elif best == s_hi and s_hi * 10 <= SMOOTH_RANGE[1]:
+                    trial[s_hi * 10] = held_out(s_hi * 10, trial[s_hi][1])
+                else:
+                    break
+            tried[s.id] = [{"smooth": k, "holdout_rms_v": trial[k][0]} for k in sorted(trial)]
+            chosen[s.id] = best
+            c_tr = trial[best][1]
+        else:
+            chosen[s.id] = smooth
+            c_tr = _solve(nes[si], wts, pen, smooth, (0,), n_coef)
+        c = _solve(nes[si], wts, pen, chosen[s.id], (0, 1), n_coef, x0=c_tr)
+        for ai in range(n_ax):
+            ne = nes[si][ai]
+            after_ss[col + ai] = ne.ss(c)
+            holdout_rms[lay.channels[col + ai]] = float(
+                np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
+        grid = c.reshape(shape[0], shape[1], n_comp)
+        for ci, j in enumerate(comps[si]):
+            coef[si, j] = grid[:, :, ci]
+        col += n_ax
+
+    rms_before = np.sqrt(before_ss / np.maximum(before_n, 1))
+    rms_after = np.sqrt(after_ss / np.maximum(before_n, 1))
+    ch = lay.channels
+    info = {
+        "kind": "uniform cubic B-spline per sensor and world field component",
+        "step_mm": step,
+        "grid_shape": [int(shape[0]), int(shape[1])],
+        "penalty": "curvature: second differences along X and Y plus twice the mixed difference",
+        "smooth": chosen,
+        "smooth_candidates": tried,
+        "min_count": int(min_count),
+        "source": str(path),
+        "base_model": {"path": str(model_path), "fingerprint": model_fingerprint(base)},
+        "n_samples": int(n_rows),
+        "residual_rms_before_v": dict(zip(ch, map(float, rms_before), strict=True)),
+        "residual_rms_after_v": dict(zip(ch, map(float, rms_after), strict=True)),
+        "holdout_rms_v": holdout_rms,
+        "swept_mm": {s.id: {"x": [float(lo[si, 0]), float(hi[si, 0])],
+                            "y": [float(lo[si, 1]), float(hi[si, 1])]}
+                     for si, s in enumerate(sensors)},
+        "mapped_mm": {s.id: {"x": [float(origin[si, 0]), float(origin[si, 0] + w * step)],
+                             "y": [float(origin[si, 1]), float(origin[si, 1] + h * step)]}
+                      for si, s in enumerate(sensors)},
+        "samples_in_map": {s.id: int(used[si]) for si, s in enumerate(sensors)},
+        "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
+    }
+    rmap = ResidualMap(step_mm=step, origin_mm=origin, coef=coef, info=info)
+    noise = np.where(before_n > 0, np.maximum(rms_after, 1e-9), base.noise_v)
+    fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
+    new = replace(base, residual_map=rmap, noise_v=noise, fit_info=fit_info)
+    return FieldCalResult(new, info)
+
+
+def calibrate_field(log_path, model_path, output=None, *, step_mm=DEFAULT_STEP_MM,
+                    smooth="auto", min_count=DEFAULT_MIN_COUNT):
+    """Fit residual maps on a calibration log and (optionally) write the new model JSON."""
+    from .atomic import check_not_input
+
+    check_not_input(output, [log_path, model_path])
+    res = fit_field_map(log_path, load_model(model_path), step_mm=step_mm, smooth=smooth,
+                        min_count=min_count, path=str(log_path), model_path=str(model_path))
+    if output is not None:
+        res.model.save(output)
+        res.output = str(output)
+    return res
