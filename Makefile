@@ -22,7 +22,7 @@ H := 1,2,3,4,5,7,9
 demo: install
 	@mkdir -p out
 	$(MP) fit $(SD)/raster.parquet --terms full --harmonics $(H) -o out/model.json
-	$(MP) calibrate --reference $(SD)/raster.parquet --kind field --model out/model.json -o out/model_field.json
+	$(MP) calibrate --reference $(SD)/raster.parquet --kind field --model out/model.json --map-step-mm 1 -o out/model_field.json
 	$(MP) estimate $(SD)/raster.parquet --model out/model.json --dof 3 -o out/raster_nls.parquet
 	$(MP) calibrate out/raster_nls.parquet --reference $(SD)/raster.parquet --cell-mm 2 --fill nearest -o out/caltable.parquet
 	@for s in nls glsdc ekf ukf; do \

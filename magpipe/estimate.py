@@ -110,6 +110,12 @@ def _prepare(model, solver_name, settings, noise_v, gap_mm):
     if settings.max_iter == SolverSettings.max_iter and solver_name == "glsdc":
         st[C.S_MAX_ITER] = 200  # alpha = 0.2 needs tens of iterations from a cold start
     inv_var = 1.0 / np.asarray(model.noise_v, float) ** 2
+    if model.residual_map is not None:
+        # outside its maps a calibrated model is the plain Fourier model: weigh it so there
+        before = model.residual_map.info.get("residual_rms_before_v", {})
+        out_noise = np.array([max(float(before.get(c, n)), n)
+                              for c, n in zip(model.channels, model.noise_v, strict=True)])
+        st = np.concatenate([st, 1.0 / out_noise**2])
     return model, solver, settings, st, inv_var
 
 

@@ -485,7 +485,10 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
         "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
     }
     rmap = ResidualMap(step_mm=step, origin_mm=origin, coef=coef, info=info)
-    noise = np.where(before_n > 0, np.maximum(rms_after, 1e-9), base.noise_v)
+    # the solvers' noise: the held-out residual (what the map does between the raster's
+    # lines), never less than the residual on the data it was fitted to
+    held = np.array([holdout_rms.get(c, np.nan) for c in ch])
+    noise = np.where(before_n > 0, np.fmax(np.maximum(rms_after, 1e-9), held), base.noise_v)
     fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
     new = replace(base, residual_map=rmap, noise_v=noise, fit_info=fit_info)
     return FieldCalResult(new, info)

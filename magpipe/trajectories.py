@@ -83,16 +83,16 @@ def rotation(t, duration, pitch, rate):
 
 
 def raster(t, duration, pitch, rate):
-    """A calibration raster: serpentine lines over two pitches, each line ~1 mm apart,
-    with a slow rotation of +-5 deg so field maps see every sensor heading."""
-    n_lines = 100
+    """A calibration raster: 250 serpentine lines over two pitches (~0.4 mm apart), with a
+    slow rotation of +-5 deg (1.5 cycles) so field maps see every sensor heading."""
+    n_lines = 250
     u = t / duration * n_lines
     line = np.floor(u)
     frac = u - line
     span = 2 * pitch
     x = span * np.where(line % 2 == 0, frac, 1 - frac)
     y = span * (line + frac) / n_lines
-    th = np.deg2rad(5.0) * np.sin(2 * np.pi * 3.5 * t / duration)
+    th = np.deg2rad(5.0) * np.sin(2 * np.pi * 1.5 * t / duration)
     return x, y, th
 
 

@@ -10,12 +10,12 @@ M="${MAGPIPE:-../.venv/bin/magpipe}"
 ARRAY="--field halbach --remanence-spread 0.01 --direction-error-deg 1 --magnet-pos-error-mm 0.05 --magnet-seed 7"
 SENSORS="--noise-mv 1 --offset-mv 5 --gain-error 0.005 --misalign-deg 0.2"
 # calibration raster over two pitches with +-5 deg rotation (fit and calibration data)
-$M simulate --layout kawato3.json --trajectory raster --rate 500 --duration 40 --seed 1 $ARRAY $SENSORS -o raster.parquet
+$M simulate --layout kawato3.json --trajectory raster --rate 300 --duration 150 --seed 1 $ARRAY $SENSORS -o raster.parquet
 # a test run: 4 mm steps with standstill, then 10 um steps (Kawato-Kim Figs. 6-7)
 $M simulate --layout kawato3.json --trajectory steps --rate 800 --duration 10 --seed 2 $ARRAY $SENSORS -o steps.parquet
 # a circle with +-5 deg rotation (held out from the calibration)
 $M simulate --layout kawato3.json --trajectory circle --rate 800 --duration 10 --seed 3 $ARRAY $SENSORS -o circle.parquet
 # the patent's four linear Bz sensors: a raster to fit and a zigzag to estimate
-$M simulate --layout linear4.json --trajectory raster --rate 500 --duration 20 --seed 4 $ARRAY $SENSORS -o linear4_raster.parquet
+$M simulate --layout linear4.json --trajectory raster --rate 200 --duration 60 --seed 4 $ARRAY $SENSORS -o linear4_raster.parquet
 $M simulate --layout linear4.json --trajectory zigzag --rate 800 --duration 5 --seed 5 $ARRAY $SENSORS -o linear4_zigzag.parquet
 ls -l *.parquet

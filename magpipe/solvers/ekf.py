@@ -2,7 +2,9 @@
 
 Per sample: exact prediction of the linear process (``F P F^T + Q``), then one
 update with the model's readings and analytic Jacobian at the prediction, the
-covariance in Joseph form ``(I - K H) P (I - K H)^T + K R K^T``.  Around that the
+covariance in Joseph form ``(I - K H) P (I - K H)^T + K R K^T``.  Where that update
+fails its gates and a maneuver or outliers are tried instead, the update is iterated
+(relinearized at the estimate, Gauss-Newton on the posterior).  Around that the
 shared Kalman loop (:mod:`magpipe.solvers.kf_common`): global acquisition at the
 start and on lost lock, per-channel outlier gates, prediction through missing
 readings, the patent's amplitude states with ``estimate_amplitude``.

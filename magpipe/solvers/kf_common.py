@@ -215,7 +215,9 @@ def cv_predict(x, p, dof, na, nx, dt, q_lin, q_ang, amp_var):
 # -- measurement model --------------------------------------------------------------------
 
 
-@njit(cache=True)
+# the model evaluations and moments are inlined (numba IR): called through a function
+# boundary they cost the UKF a quarter of its time
+@njit(cache=True, inline="always")
 def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy, outside,
             ws):
     """Readings ``h`` (C,) in V at state ``x`` and their Jacobian ``hmat`` (C, dof + na).
@@ -250,7 +252,7 @@ def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy,
         hmat[c, dof + 1] = hy[c]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
     """EKF: predicted readings, their covariance H P H^T and the cross-covariance P H^T.
 
@@ -259,7 +261,7 @@ def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
     ``w.syy`` (C, C, without R), ``w.pxy`` (nx, C), and the model at ``xlin``: ``w.h0``
     (readings) and ``w.hmat`` (Jacobian).
     """
-    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, _, _, _, _, _, ws) = w
+    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, _, _, _, _, _, ws, _, _) = w
     measure(xlin, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy,
             outside, ws)
     nm = dof + na
@@ -285,6 +287,12 @@ def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
 
 
 @njit(cache=True)
+def _perm3(i):
+    """State index of row i of the (theta, x, y, rest) order."""
+    return 2 if i == 0 else (i - 1 if i < 3 else i)
+
+
+@njit(cache=True, inline="always")
 def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
 
@@ -296,8 +304,8 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     parts.  Only the 2 dof + 1 points that move the pose evaluate the model: the sums are
     the full sigma-point sums, computed without repeating equal terms.
     """
-    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, lc, sig, ys, hs, hms,
-     ws) = w
+    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, lc, sig, ys, hs, hms, ws,
+     pt, lt) = w
     n_ch = h0.shape[0]
     nm = dof + na
     alpha = st[C.S_UKF_ALPHA]
@@ -308,7 +316,21 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     wm0 = lam / (nx + lam)
     wc0 = wm0 + 1.0 - alpha * alpha + st[C.S_UKF_BETA]
     wi = 0.5 / (nx + lam)
-    repair_cov(p, nx, lc)
+    if dof == 3:
+        # the square root in the order (theta, x, y): the points of the x and y columns keep
+        # the centre's heading, whose rotation the model caches
+        for i in range(nx):
+            for j in range(nx):
+                pt[i, j] = p[_perm3(i), _perm3(j)]
+        if repair_cov(pt, nx, lt) != 0:
+            for i in range(nx):
+                for j in range(nx):
+                    p[_perm3(i), _perm3(j)] = pt[i, j]
+        for i in range(nx):
+            for j in range(nx):
+                lc[_perm3(i), j] = lt[i, j]
+    else:
+        repair_cov(p, nx, lc)
     # centre (also the EKF-style Jacobian, used for the posterior residual)
     measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy,
             outside, ws)
@@ -338,12 +360,15 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
         for k in range(n_pts):
             s += wi * ys[k, c]
         yhat[c] = s
+    for k in range(n_pts):  # deviations from the mean, in place
+        for c in range(n_ch):
+            ys[k, c] -= yhat[c]
     for a in range(n_ch):
         da = h0[a] - yhat[a]
         for b in range(a + 1):
             s = w0c * da * (h0[b] - yhat[b])
             for k in range(n_pts):
-                s += wi * (ys[k, a] - yhat[a]) * (ys[k, b] - yhat[b])
+                s += wi * ys[k, a] * ys[k, b]
             syy[a, b] = s
             syy[b, a] = s
     # cross-covariance: the centre and the velocity columns' points add nothing
@@ -388,7 +413,8 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
     p0x = pose[0]
     p0y = pose[1]
     p0t = pose[2]
-    while n_use > min_ch and cost / max(n_use - dof, 1) > gate:
+    n_min = max(min_ch, n_use - max_drop(n_use, dof))
+    while n_use > n_min and cost / max(n_use - dof, 1) > gate:
         worst = -1
         zmax = ogate
         for c in range(n_ch):
@@ -441,6 +467,15 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
 
 
 @njit(cache=True)
+def max_drop(n_use, dof):
+    """Most outlier channels one sample may drop: more over the gate is a bad sample.
+
+    Dropping down to dof + 1 channels would let a fit explain any readings.
+    """
+    return max(1, (n_use - dof - 1) // 2)
+
+
+@njit(cache=True)
 def _pose_std(p, dof):
     s = max(np.sqrt(max(p[0, 0], 0.0)), np.sqrt(max(p[1, 1], 0.0)))
     if dof == 3:
@@ -490,40 +525,48 @@ def _worst(v, inv_var, use, yhat, syy):
 
 
 @njit(cache=True)
-def _innovation(v, inv_var, use, n_use, min_ch, ogate, yhat, syy, idx, su, lsu, innov, sinv):
-    """Drop outlier channels (worst first, while over ``ogate``), then factor S, whiten nu.
+def _innovation(v, inv_var, use, n_use, n_min, gate, ogate, yhat, syy, idx, su, lsu, dinv,
+                white):
+    """Factor S and whiten the innovation; drop channels (worst first) while it fails the gates.
 
-    Returns (channels used, NIS, largest normalized innovation left); ``idx[:nu]`` lists
-    the channels, ``lsu`` holds chol S, ``sinv`` S^-1 nu.
+    The gates: NIS over ``gate`` times the channels, or a normalized innovation over
+    ``ogate``; channels are dropped down to ``n_min`` at most.  Returns (channels used,
+    NIS, largest normalized innovation left); ``idx[:nu]`` lists the channels, ``lsu``
+    holds L = chol S and ``dinv`` its reciprocal diagonal, ``white`` L^-1 nu.
     """
-    zmax, worst = _worst(v, inv_var, use, yhat, syy)
-    while n_use > min_ch and zmax > ogate:
+    while True:
+        zmax, worst = _worst(v, inv_var, use, yhat, syy)
+        nu = 0
+        for c in range(v.shape[0]):
+            if use[c]:
+                idx[nu] = c
+                nu += 1
+        for a in range(nu):
+            ca = idx[a]
+            for b in range(nu):
+                su[a, b] = syy[ca, idx[b]]
+            su[a, a] += 1.0 / inv_var[ca]
+        chol_psd(su, nu, lsu)
+        for a in range(nu):
+            dinv[a] = 1.0 / lsu[a, a]
+        nis = 0.0
+        for a in range(nu):  # forward substitution: white = L^-1 nu
+            q = v[idx[a]] - yhat[idx[a]]
+            for k in range(a):
+                q -= lsu[a, k] * white[k]
+            q *= dinv[a]
+            white[a] = q
+            nis += q * q
+        if (nis <= gate * nu and zmax <= ogate) or n_use <= n_min:
+            return nu, nis, zmax
         use[worst] = False
         n_use -= 1
-        zmax, worst = _worst(v, inv_var, use, yhat, syy)
-    nu = 0
-    for c in range(v.shape[0]):
-        if use[c]:
-            idx[nu] = c
-            nu += 1
-    for a in range(nu):
-        ca = idx[a]
-        innov[a] = v[ca] - yhat[ca]
-        for b in range(nu):
-            su[a, b] = syy[ca, idx[b]]
-        su[a, a] += 1.0 / inv_var[ca]
-    chol_psd(su, nu, lsu)
-    chol_solve(lsu, nu, innov, sinv)
-    nis = 0.0
-    for a in range(nu):
-        nis += innov[a] * sinv[a]
-    return nu, nis, zmax
 
 
 @njit(cache=True)
 def _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use):
     """The model at state x against the used readings: (chi-square, max |r|/sigma, sum r^2)."""
-    (pose3, _, _, jac, hx, hy, jy, outside, _, _, _, _, _, _, hs, hms, ws) = w
+    (pose3, _, _, jac, hx, hy, jy, outside, _, _, _, _, _, _, hs, hms, ws, _, _) = w
     measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy,
             outside, ws)
     chi2 = 0.0
@@ -539,25 +582,39 @@ def _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use):
 
 
 @njit(cache=True)
-def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, sinv, brow, kg, amat,
+def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, white, kg, amat,
                 tmat, dx, lp):
-    """x += K nu and the covariance update, K = Pxy S^-1 (Joseph form for the EKF)."""
+    """x += K nu and the covariance update, K = Pxy S^-1 (Joseph form for the EKF).
+
+    With L = chol S and W = L^-1 Pxy^T (rows of ``kg`` hold W^T): K nu = W^T L^-1 nu and
+    K S K^T = W^T W, so the UKF needs forward substitutions only.
+    """
     for r in range(nx):
-        for a in range(nu):
-            brow[a] = pxy[r, idx[a]]
-        chol_solve(lsu, nu, brow, kg[r])
         s = 0.0
         for a in range(nu):
-            s += brow[a] * sinv[a]
+            q = pxy[r, idx[a]]
+            for k in range(a):
+                q -= lsu[a, k] * kg[r, k]
+            q *= dinv[a]
+            kg[r, a] = q
+            s += q * white[a]
         dx[r] = s
     if mode == MODE_UKF:
-        for r in range(nx):  # P - K S K^T = P - K Pxy^T
-            for c in range(nx):
+        for r in range(nx):  # P - W^T W
+            for c in range(r + 1):
                 s = 0.0
                 for a in range(nu):
-                    s += kg[r, a] * pxy[c, idx[a]]
+                    s += kg[r, a] * kg[c, a]
                 p[r, c] -= s
-    else:  # (I - K H) P (I - K H)^T + K R K^T
+                if c != r:
+                    p[c, r] = p[r, c]
+    else:  # (I - K H) P (I - K H)^T + K R K^T, K^T = L^-T W
+        for r in range(nx):
+            for a in range(nu - 1, -1, -1):
+                q = kg[r, a]
+                for k in range(a + 1, nu):
+                    q -= lsu[k, a] * kg[r, k]
+                kg[r, a] = q * dinv[a]
         for r in range(nx):
             for c in range(nx):
                 s = 1.0 if r == c else 0.0
@@ -580,7 +637,7 @@ def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, sinv, brow
                     s += kg[r, a] * kg[c, a] / inv_var[idx[a]]
                 p[r, c] = s
                 p[c, r] = s
-    repair_cov(p, nx, lp)
+        repair_cov(p, nx, lp)
     for r in range(nx):
         x[r] += dx[r]
 
@@ -649,7 +706,7 @@ def _reset_pose(x, p, nx, dof, na, pose, cov):
 
 
 @njit(cache=True)
-def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, events):
+def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected, events):
     """Filter a batch of samples (EKF or UKF by ``mode``); fills ``out``, updates ``carry``.
 
     ``mx``, ``my`` are the model's X and Y parts (:func:`amplitude_arrays`) when
@@ -658,15 +715,37 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
     Per sample: predict; with too few readings stop there (``F_PREDICTED``, not valid).
     Where the prediction is too uncertain for a local update (position std over
     pitch/20, after a gap), fix the sample globally around the prediction and use the
-    fix as a measurement of the pose.  Otherwise update locally: outlier channels are
-    dropped, and an innovation over the NIS bound ``S_RES_GATE * channels`` is first
-    taken for a maneuver (velocity prior added), then skipped (not valid); after
-    ``S_LOST_SAMPLES`` such samples in a row the lock is lost and the pose re-acquired
-    around the prediction (the period count kept; ``F_PERIOD_UNCERTAIN`` where the
-    position std then exceeds pitch/4).
+    fix as a measurement of the pose.  Otherwise update locally, trying in turn:
+
+    1. all channels, accepted when the NIS is within ``S_RES_GATE`` per channel (a
+       chi-square bound) and every normalized innovation within ``S_OUTLIER_GATE``;
+    2. outliers: channels dropped worst first (a few at most, ``F_REJECTED``);
+    3. a maneuver: all channels, the velocity as uncertain as at a fix (a reversal in
+       one sample, say); the EKF iterates this update (an iterated EKF).
+
+    2 and 3 are accepted only where the posterior explains the readings as the noise
+    does.  Where none is, the prediction stands (not valid, ``F_PREDICTED``); after
+    ``S_LOST_SAMPLES`` such samples in a row the lock is lost (``E_LOST``) and the
+    sample fixed globally around the prediction, which keeps the period count
+    (``F_PERIOD_UNCERTAIN`` where the position std then exceeds pitch/4).  A fix that
+    explains nothing either is retried every ``S_LOST_SAMPLES`` samples.
+
+    ``O_ITER`` counts the measurement passes (sigma-point passes or linearizations) of
+    a local update, the Gauss-Newton iterations of a fix; ``O_NIS`` is the NIS of the
+    accepted update (of the nominal one where none was), a fix's chi-square; ``O_RES``
+    the rms residual of the posterior (linearized about the prediction for update 1).
     """
     n, n_ch = readings.shape
     n_s = m[0].shape[0]
+    # channels of sensors outside a residual map weigh with the plain model's residual
+    # (st carries those inverse variances after its N_SETTINGS entries)
+    has_out_noise = st.shape[0] > C.N_SETTINGS and m[8].shape[2] > 0
+    inv_var = inv_var_in.copy()
+    ws_out = workspace(n_s, m[7])
+    h_out = np.zeros(n_ch)
+    j_out = np.zeros((n_ch, 3))
+    o_out = np.zeros(n_s, dtype=np.int64)
+    pose_out = np.zeros(3)
     dof = int(st[C.S_DOF])
     na = 2 if st[C.S_EST_AMP] > 0 else 0
     nx = 2 * dof + na
@@ -687,7 +766,8 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
          np.zeros(n_ch), np.zeros(n_ch), np.zeros((n_ch, 3)), np.zeros(n_s, dtype=np.int64),
          np.zeros(n_ch), np.zeros((n_ch, n_ch)), np.zeros((NX_MAX, n_ch)),
          np.zeros((NX_MAX, NX_MAX)), np.zeros(NX_MAX), np.zeros((2 * NM_MAX, n_ch)),
-         np.zeros(n_ch), np.zeros((n_ch, NM_MAX)), workspace(n_s, m[7]))
+         np.zeros(n_ch), np.zeros((n_ch, NM_MAX)), workspace(n_s, m[7]),
+         np.zeros((NX_MAX, NX_MAX)), np.zeros((NX_MAX, NX_MAX)))
     h0 = w[1]
     hmat = w[2]
     jac = w[3]
@@ -701,8 +781,8 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
     idx = np.zeros(n_ch, dtype=np.int64)
     su = np.zeros((n_ch, n_ch))
     lsu = np.zeros((n_ch, n_ch))
-    innov = np.zeros(n_ch)
-    sinv = np.zeros(n_ch)
+    dinv = np.zeros(n_ch)
+    white = np.zeros(n_ch)
     brow = np.zeros(max(n_ch, 3))
     kg = np.zeros((NX_MAX, max(n_ch, 3)))
     amat = np.zeros((NX_MAX, NX_MAX))
@@ -715,6 +795,7 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
     pm = np.zeros((NX_MAX, NX_MAX))
     pose = np.zeros(3)
     cov = np.zeros((3, 3))
+    coef_g = m[2].copy()
     zs = np.zeros((3, 3))
     lz = np.zeros((3, 3))
     zb = np.zeros(3)
@@ -749,6 +830,16 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
             cv_predict(x, p, dof, na, nx, dt, q_lin, q_ang, amp_var)
             t_state = t[i]
             sig_pos = _pose_std(p, dof)
+        if has_out_noise:
+            if lock:
+                pose_out[0] = x[0]
+                pose_out[1] = x[1]
+                pose_out[2] = x[2] if dof == 3 else th_fix
+                predict_ws(pose_out, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
+                           m[10], m[11], h_out, j_out, o_out, ws_out)
+            for c in range(n_ch):
+                out_c = (not lock) or o_out[m[4][c]] != 0
+                inv_var[c] = st[C.N_SETTINGS + c] if out_c else inv_var_in[c]
         if n_use < min_ch:  # too few readings: propagate only
             flags |= C.F_PREDICTED
             if lock:
@@ -761,14 +852,16 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
             events[C.E_PREDICTED] += 1
             events[C.E_INVALID] += 1
             continue
+        n_keep = max(min_ch, n_avail - max_drop(n_avail, dof))
         # 0 local update, 1 start, 2 prediction too uncertain for a local update, 3 lost lock
         fix = 0 if lock and sig_pos <= LOCAL_FRAC * pitch else (2 if lock else 1)
         valid = False
         iters = 1
         if fix == 0:
-            # hypotheses in turn: nominal; a maneuver (all channels); outlier channels.  The
-            # EKF iterates the latter two (Gauss-Newton on the posterior, as an iterated EKF):
-            # a maneuver moves the pose by more than one linearization holds.
+            # hypotheses in turn: nominal; outlier channels (dropped, worst first); a maneuver
+            # (all channels, velocity prior added).  The EKF iterates the latter two (Gauss-
+            # Newton on the posterior, an iterated EKF): a maneuver moves the pose by more
+            # than one linearization holds.
             for r in range(nx):
                 x0[r] = x[r]
                 for c in range(nx):
@@ -777,6 +870,8 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
             accepted = False
             nu = 0
             nis = np.inf
+            nis0 = np.inf
+            iters = 0
             for hyp in range(3):
                 for c in range(n_ch):
                     use[c] = avail[c]
@@ -786,7 +881,7 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
                     xl[r] = x0[r]
                     for c in range(nx):
                         p[r, c] = p0[r, c]
-                if hyp == 1:
+                if hyp == 2:
                     _maneuver(p, dof, iv, dt)
                 for r in range(nx):
                     for c in range(nx):
@@ -804,18 +899,21 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
                     else:
                         ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xl)
                     nu, nis, zmax = _innovation(v, inv_var, use, n_use,
-                                                min_ch if hyp == 2 and it == 0 else n_ch,
-                                                ogate, yhat, syy, idx, su, lsu, innov, sinv)
+                                                n_keep if hyp == 1 and it == 0 else n_ch,
+                                                gate, ogate, yhat, syy, idx, su, lsu, dinv,
+                                                white)
+                    iters += 1
+                    if hyp == 0:
+                        nis0 = nis
                     n_use = nu
-                    _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, sinv,
-                                brow, kg, amat, tmat, dx, lp)
+                    _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv,
+                                white, kg, amat, tmat, dx, lp)
                     step = 0.0
                     for q in range(nm):
                         step = max(step, abs(x[q] - xl[q]))
                         xl[q] = x[q]
                     if step < tol:
                         break
-                iters = hyp + 1
                 if not (nis <= gate * nu and zmax <= ogate):
                     continue
                 if hyp == 0:
@@ -833,7 +931,7 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
                     x[r] = x0[r]
                     for c in range(nx):
                         p[r, c] = p0[r, c]
-            o[C.O_NIS] = nis
+            o[C.O_NIS] = nis if accepted else nis0
             n_use = nu
             if accepted:
                 valid = True
@@ -871,9 +969,15 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
                 use[c] = avail[c]
             cx = st[C.S_START_X] if fix == 1 else x[0]
             cy = st[C.S_START_Y] if fix == 1 else x[1]
+            if na == 2:  # the model at the gains estimated so far (1 at the start)
+                ga = x[dof] if lock else 1.0
+                gb = x[dof + 1] if lock else 1.0
+                for q in range(coef_g.size):
+                    coef_g.flat[q] = ga * mx[2].flat[q] + gb * my[2].flat[q]
+            mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11])
             cost, amb, iters, n_use, n_drop = global_fix(v, inv_var, use, n_avail, dof, cx, cy,
-                                                         st, m, h0, jac, outside, pose, cov, keep,
-                                                         w[16])
+                                                         st, mg, h0, jac, outside, pose, cov,
+                                                         keep, w[16])
             if fix > 1:
                 events[C.E_REACQUIRED] += 1
             flags |= C.F_ACQUIRED
@@ -887,7 +991,9 @@ def kf_track(mode, t, readings, inv_var, m, mx, my, st, carry, out, rejected, ev
             o[C.O_RES] = np.sqrt(jres / max(n_use, 1))
             o[C.O_NIS] = cost
             valid = np.isfinite(cost) and cost / max(n_use - dof, 1) <= gate
-            if valid:
+            # the first fix starts the filter even where it misfits (the covariance says so;
+            # with gains the misfit may be the field's amplitude, which the filter learns)
+            if valid or (fix == 1 and np.isfinite(cost)):
                 if n_drop > 0:
                     flags |= C.F_REJECTED
                     for c in range(n_ch):

@@ -110,8 +110,15 @@ def _worst_channel(v, h, inv_var, use):
 
 
 @njit(cache=True)
-def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
-    """Track a batch of samples; fills ``out`` and updates ``carry`` in place."""
+def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events):
+    """Track a batch of samples; fills ``out`` and updates ``carry`` in place.
+
+    ``st`` may carry, after its N_SETTINGS entries, one inverse variance per channel to use
+    where the channel's sensor lies outside the model's residual map.
+    """
+    has_out_noise = st.shape[0] > C.N_SETTINGS and m[8].shape[2] > 0
+    iv = inv_var_in.copy()
+    inv_var = iv
     n, n_ch = readings.shape
     n_dof = int(st[C.S_DOF])
     pitch = st[C.S_PITCH]
@@ -152,12 +159,23 @@ def ls_track(mode, t, readings, inv_var, m, st, carry, out, rejected, events):
                 r = dt_last / (carry[K_T] - carry[K_TP])
                 for q in range(3):
                     pred[q] += r * (carry[K_X + q] - carry[K_PX + q])
+        elif carry[K_NPREV] > 0:
+            # lock lost: search around the last good pose, so the period count carries on
+            for q in range(3):
+                pred[q] = carry[K_X + q]
+            flags |= C.F_PERIOD_UNCERTAIN
         else:
             pred[0] = st[C.S_START_X]
             pred[1] = st[C.S_START_Y]
             pred[2] = st[C.S_THETA_FIXED]
         if n_dof == 2:
             pred[2] = st[C.S_THETA_FIXED]
+        # channels of sensors outside a residual map weigh with the plain model's residual
+        if has_out_noise:
+            predict_ws(pred, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
+                       m[11], h, jac, outside, ws)
+            for c in range(n_ch):
+                iv[c] = st[C.N_SETTINGS + c] if outside[m[4][c]] else inv_var_in[c]
         acquired = False
         ambiguous = False
         jumped = False

@@ -16,6 +16,12 @@ IV.  the update: the sigma points through the field model, ``y_hat``, ``P_yy + R
 V.   all channels of a sample in one pass (R is diagonal; the patent's loop over the
      sensors would redraw sigma points per channel for the same information).
 
+Only the 2 dof + 1 sigma points that move the pose evaluate the field model: those of
+the velocity columns read exactly as the centre, those of the gain columns reuse the
+centre's X and Y parts (the sums are the full sigma-point sums).  With dof 3 the
+square root is the Cholesky factor in the order (theta, x, y), a valid square root
+that keeps the heading of the x and y columns' points at the centre's.
+
 Covariances are symmetrized and factorized with a jittered Cholesky that falls
 back to the diagonal, so a run never stops at a matrix that is not positive
 definite.  The loop around (acquisition, outliers, gaps, lost lock) is shared with
