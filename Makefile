@@ -43,7 +43,7 @@ clean-cache:
 	find magpipe -name '*.nbi' -delete -o -name '*.nbc' -delete
 
 test: install
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -q
 
 bench: install
 	$(BIN)/python benchmarks/run.py

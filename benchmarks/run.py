@@ -110,8 +110,9 @@ def filterpy_ukf(lg, model, n, settings):
     def hx(x):
         return hj(x[0], x[1])[0].copy()
 
-    pts = MerweScaledSigmaPoints(4, alpha=settings.ukf_alpha, beta=settings.ukf_beta,
-                                 kappa=settings.ukf_kappa)
+    pts = MerweScaledSigmaPoints(
+        4, alpha=settings.ukf_alpha, beta=settings.ukf_beta, kappa=settings.ukf_kappa
+    )
     f = UnscentedKalmanFilter(dim_x=4, dim_z=len(model.channels), dt=dt, fx=fx, hx=hx, points=pts)
     f.x = np.array([lg.reference["x_mm"][0], lg.reference["y_mm"][0], 0.0, 0.0])
     f.P = np.diag([0.01, 0.01, 1e4, 1e4])
@@ -129,8 +130,7 @@ def filterpy_ukf(lg, model, n, settings):
 
 def bench_model(label, lg, model, n_mag, n_peer, rows):
     settings = SolverSettings()
-    bound = 1e3 * rms_bound(crlb_std(model, lg.reference["x_mm"][:n_mag],
-                                     lg.reference["y_mm"][:n_mag]))
+    bound = 1e3 * rms_bound(crlb_std(model, lg.reference["x_mm"][:n_mag], lg.reference["y_mm"][:n_mag]))
     sub = lg.slice(slice(0, n_mag))
     res = {}
     for solver in ("nls", "glsdc", "ekf", "ukf"):
@@ -157,8 +157,16 @@ def bench_model(label, lg, model, n_mag, n_peer, rows):
             peer, prate, prmse = "FilterPy UKF", fp_rate, fp_rmse
         # accuracy on the same samples as the peer
         same = _rmse(tr["x_mm"], tr["y_mm"], lg, n_peer)
-        rows.append((label, solver, f"{rate:,.0f}", f"{peer} {prate:,.0f}", f"{rmse[0]:.2f} / {rmse[1]:.2f}",
-                     f"{rate / prate:,.0f}x  (rmse on peer's {n_peer}: {same[0]:.2f} vs {prmse[0]:.2f} um)"))
+        rows.append(
+            (
+                label,
+                solver,
+                f"{rate:,.0f}",
+                f"{peer} {prate:,.0f}",
+                f"{rmse[0]:.2f} / {rmse[1]:.2f}",
+                f"{rate / prate:,.0f}x  (rmse on peer's {n_peer}: {same[0]:.2f} vs {prmse[0]:.2f} um)",
+            )
+        )
 
 
 def bench_memory(tmp):
@@ -167,15 +175,20 @@ def bench_memory(tmp):
 
     log = Path(tmp) / "big.parquet"
     t0 = time.process_time()
-    simulate("kawato3", log, trajectory="zigzag", duration_s=5000, rate_hz=10_000, seed=9,
-             batch_samples=1_000_000)
-    print(f"  wrote 50M-sample log in {time.process_time() - t0:.0f} s "
-          f"({log.stat().st_size / 1e9:.2f} GB)", file=sys.stderr)
+    simulate(
+        "kawato3", log, trajectory="zigzag", duration_s=5000, rate_hz=10_000, seed=9, batch_samples=1_000_000
+    )
+    print(
+        f"  wrote 50M-sample log in {time.process_time() - t0:.0f} s ({log.stat().st_size / 1e9:.2f} GB)",
+        file=sys.stderr,
+    )
     model = Path(tmp) / "m.json"
     fit_log(read_log_head(log), "separable", (1, 5)).model.save(model)
-    code = ("import resource, magpipe.estimate as e; "
-            f"r = e.estimate({str(log)!r}, {str(model)!r}, {str(Path(tmp) / 't.parquet')!r}, 'nls'); "
-            "print(r.samples, r.samples_per_s, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    code = (
+        "import resource, magpipe.estimate as e; "
+        f"r = e.estimate({str(log)!r}, {str(model)!r}, {str(Path(tmp) / 't.parquet')!r}, 'nls'); "
+        "print(r.samples, r.samples_per_s, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, rate, rss_kb = out.stdout.split()
     return int(n), float(rate), int(rss_kb) / 1024
@@ -193,37 +206,54 @@ def main():
     ap.add_argument("--big", action="store_true", help="also the 50M-sample memory check")
     args = ap.parse_args()
     n_mag, n_peer = (20_000, 300) if args.quick else (200_000, 2_000)
-    print(f"magpipe benchmark on {platform.processor() or platform.machine()}, "
-          f"{os.cpu_count()} cores, Python {platform.python_version()}", file=sys.stderr)
+    print(
+        f"magpipe benchmark on {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, Python {platform.python_version()}",
+        file=sys.stderr,
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         fitlog = Path(tmp) / "fit.parquet"
         simulate("kawato3", fitlog, trajectory="raster", duration_s=60, rate_hz=2000, seed=1)
         runlog = Path(tmp) / "run.parquet"
-        simulate("kawato3", runlog, trajectory="zigzag", duration_s=n_mag / 10_000, rate_hz=10_000,
-                 seed=2)
+        simulate("kawato3", runlog, trajectory="zigzag", duration_s=n_mag / 10_000, rate_hz=10_000, seed=2)
         lg = read_log(runlog)
         sep = fit_log(fitlog, "separable", (1, 5)).model
         bench_model("kawato3, separable h=1,5 (9 terms/ch)", lg, sep, n_mag, n_peer, rows)
         fitlog_f = Path(tmp) / "fit_full.parquet"
-        simulate("kawato3", fitlog_f, trajectory="raster", duration_s=60, rate_hz=2000, seed=3,
-                 basis="full", harmonics=(1, 3, 5, 7, 9))
+        simulate(
+            "kawato3",
+            fitlog_f,
+            trajectory="raster",
+            duration_s=60,
+            rate_hz=2000,
+            seed=3,
+            basis="full",
+            harmonics=(1, 3, 5, 7, 9),
+        )
         runlog_f = Path(tmp) / "run_full.parquet"
-        simulate("kawato3", runlog_f, trajectory="zigzag", duration_s=n_mag / 10 / 10_000,
-                 rate_hz=10_000, seed=4, basis="full", harmonics=(1, 3, 5, 7, 9))
+        simulate(
+            "kawato3",
+            runlog_f,
+            trajectory="zigzag",
+            duration_s=n_mag / 10 / 10_000,
+            rate_hz=10_000,
+            seed=4,
+            basis="full",
+            harmonics=(1, 3, 5, 7, 9),
+        )
         full = fit_log(fitlog_f, "full", (1, 3, 5, 7, 9)).model
-        bench_model("kawato3, full h=1..9 (121 terms/ch)", read_log(runlog_f), full, n_mag // 10,
-                    n_peer // 2, rows)
+        bench_model(
+            "kawato3, full h=1..9 (121 terms/ch)", read_log(runlog_f), full, n_mag // 10, n_peer // 2, rows
+        )
         mem = bench_memory(tmp) if args.big else None
     head = ("model", "solver", "samples/s", "peer samples/s", "RMSE x / y um", "ratio")
     widths = [max(len(str(r[i])) for r in rows + [head]) for i in range(len(head))]
     for r in [head, *rows]:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)))
     if mem:
-        print(f"streaming {mem[0]:,} samples through nls: {mem[1]:,.0f} samples/s, "
-              f"peak RSS {mem[2]:.0f} MB")
-    print(f"(peak RSS of this benchmark: "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
+        print(f"streaming {mem[0]:,} samples through nls: {mem[1]:,.0f} samples/s, peak RSS {mem[2]:.0f} MB")
+    print(f"(peak RSS of this benchmark: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB)")
 
 
 if __name__ == "__main__":

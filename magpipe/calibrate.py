@@ -37,9 +37,20 @@ from .io.log import LOG_FORMAT, Log
 from .layout import Layout
 from .solvers.common import F_OUTSIDE_TABLE  # flag bit 64, shared with the solvers
 
-__all__ = ["CalTable", "CalResult", "ApplyResult", "build_lut", "calibrate", "apply_cal",
-           "load_caltable", "CAL_FORMAT", "F_OUTSIDE_TABLE", "KINDS", "FILL_RULES",
-           "OUTSIDE_POLICIES"]
+__all__ = [
+    "CalTable",
+    "CalResult",
+    "ApplyResult",
+    "build_lut",
+    "calibrate",
+    "apply_cal",
+    "load_caltable",
+    "CAL_FORMAT",
+    "F_OUTSIDE_TABLE",
+    "KINDS",
+    "FILL_RULES",
+    "OUTSIDE_POLICIES",
+]
 
 CAL_FORMAT = "magpipe.caltable/1"
 KINDS = ("lut", "field")
@@ -49,17 +60,25 @@ DEFAULT_MIN_COUNT = 5
 MAX_CELLS = 16_000_000
 _BATCH = 500_000
 _QTY = ("x", "y", "theta")
-_UNIT = {"x": ("err_x_um", "std_x_um", 1e3), "y": ("err_y_um", "std_y_um", 1e3),
-         "theta": ("err_theta_urad", "std_theta_urad", 1e6)}
+_UNIT = {
+    "x": ("err_x_um", "std_x_um", 1e3),
+    "y": ("err_y_um", "std_y_um", 1e3),
+    "theta": ("err_theta_urad", "std_theta_urad", 1e6),
+}
 
 
 def _layout_key(doc):
     """What must agree between a table's layout and a run's: pitch, zero, sensors."""
     zero = doc.get("zero", {})
-    return (round(float(doc["pitch_mm"]), 9), round(float(zero.get("x_mm", 0.0)), 9),
-            round(float(zero.get("y_mm", 0.0)), 9),
-            tuple((s["id"], round(float(s["x_mm"]), 6), round(float(s["y_mm"]), 6),
-                   tuple(s["axes"])) for s in doc["sensors"]))
+    return (
+        round(float(doc["pitch_mm"]), 9),
+        round(float(zero.get("x_mm", 0.0)), 9),
+        round(float(zero.get("y_mm", 0.0)), 9),
+        tuple(
+            (s["id"], round(float(s["x_mm"]), 6), round(float(s["y_mm"]), 6), tuple(s["axes"]))
+            for s in doc["sensors"]
+        ),
+    )
 
 
 @dataclass
@@ -96,8 +115,9 @@ class CalTable:
 
     def __post_init__(self):
         if self.outside not in OUTSIDE_POLICIES:
-            raise InputError(f"outside policy must be one of {', '.join(OUTSIDE_POLICIES)}; "
-                             f"got {self.outside!r}")
+            raise InputError(
+                f"outside policy must be one of {', '.join(OUTSIDE_POLICIES)}; got {self.outside!r}"
+            )
 
     @property
     def shape(self):
@@ -129,8 +149,9 @@ class CalTable:
                 axes.append(np.concatenate([[0.0], centres, [n * h]]))
         mode = "wrap" if self.periodic else "edge"
         vals = np.pad(vals, ((1, 1), (1, 1), (0, 0)), mode=mode)
-        return RegularGridInterpolator(tuple(axes), vals, method="linear", bounds_error=False,
-                                       fill_value=np.nan)
+        return RegularGridInterpolator(
+            tuple(axes), vals, method="linear", bounds_error=False, fill_value=np.nan
+        )
 
     def correction(self, x_mm, y_mm):
         """Return (corr (N, k) in mm / rad per :attr:`quantities`, inside (N,) bool).
@@ -183,8 +204,7 @@ class CalTable:
         out["y_mm"] = np.where(apply, y + np.where(apply, corr[:, qi["y"]], 0.0), y)
         if "theta" in qi and "theta_rad" in cols:
             th = np.asarray(cols["theta_rad"], float)
-            out["theta_rad"] = np.where(apply, th + np.where(apply, corr[:, qi["theta"]], 0.0),
-                                        th)
+            out["theta_rad"] = np.where(apply, th + np.where(apply, corr[:, qi["theta"]], 0.0), th)
         flags = np.asarray(cols.get("flags", np.zeros(n, np.int64))).astype(np.int64)
         out["flags"] = flags | np.where(off | bad, F_OUTSIDE_TABLE, 0)
         valid = np.asarray(cols.get("valid", np.ones(n, bool)), bool)
@@ -194,8 +214,7 @@ class CalTable:
             if col in cols:
                 with np.errstate(invalid="ignore"):
                     p = np.floor((val - z) / self.pitch_mm)
-                out[col] = np.where(apply, np.where(np.isfinite(p), p, 0), cols[col]).astype(
-                    np.int64)
+                out[col] = np.where(apply, np.where(np.isfinite(p), p, 0), cols[col]).astype(np.int64)
         return out, apply
 
     def apply(self, trajectory, path="<caltable>"):
@@ -212,24 +231,28 @@ class CalTable:
             return
         bf = self.meta.get("built_from", {})
         lay = bf.get("layout")
-        if lay is not None and layout_doc is not None and _layout_key(lay) != _layout_key(
-                layout_doc):
+        if lay is not None and layout_doc is not None and _layout_key(lay) != _layout_key(layout_doc):
             raise ModelError(
                 f"the table was built for layout {lay.get('name')} (pitch {lay['pitch_mm']} mm, "
                 f"sensors {', '.join(s['id'] for s in lay['sensors'])}); {run} has layout "
                 f"{layout_doc.get('name')} (pitch {layout_doc['pitch_mm']} mm, sensors "
                 f"{', '.join(s['id'] for s in layout_doc['sensors'])} or placed elsewhere); "
-                "build a table for this layout, or pass --force", path=path)
+                "build a table for this layout, or pass --force",
+                path=path,
+            )
         fp = bf.get("model_fingerprint")
         if fp is not None and fingerprint is None:
-            raise ModelError(f"{run} does not record the model it was estimated with, so the "
-                             "table cannot tell it fits; pass --force to apply it anyway",
-                             path=path)
+            raise ModelError(
+                f"{run} does not record the model it was estimated with, so the "
+                "table cannot tell it fits; pass --force to apply it anyway",
+                path=path,
+            )
         if fp is not None and fingerprint != fp:
             raise ModelError(
                 f"the table was built for model {fp} ({bf.get('model_path') or 'unknown path'}); "
                 f"{run} uses model {fingerprint}: build a table for this model, or pass --force",
-                path=path)
+                path=path,
+            )
 
     def check_compatible(self, model, path="<caltable>"):
         """Raise ModelError when the table was built for another model or layout (unless forced)."""
@@ -245,34 +268,51 @@ class CalTable:
             return
         if meta.get("caltable"):
             prev = meta["caltable"].get("path", "a calibration table")
-            raise ModelError(f"trajectory {traj_path} is already corrected by {prev}; apply a "
-                             "table to an uncorrected estimate, or pass --force", path=path)
+            raise ModelError(
+                f"trajectory {traj_path} is already corrected by {prev}; apply a "
+                "table to an uncorrected estimate, or pass --force",
+                path=path,
+            )
         dof = meta.get("settings", {}).get("dof")
         built = self.meta.get("built_from", {}).get("dof")
         if dof is not None and built is not None and int(dof) != int(built):
-            raise ModelError(f"the table was built from a {built}-DOF estimate; trajectory "
-                             f"{traj_path} is {dof}-DOF: its errors differ; pass --force to "
-                             "apply it anyway", path=path)
+            raise ModelError(
+                f"the table was built from a {built}-DOF estimate; trajectory "
+                f"{traj_path} is {dof}-DOF: its errors differ; pass --force to "
+                "apply it anyway",
+                path=path,
+            )
 
     def describe(self, path=None):
         """The table's summary for a trajectory's metadata."""
         m = self.meta
         bf = m.get("built_from", {})
-        return {"path": None if path is None else str(path), "format": CAL_FORMAT,
-                "kind": "lut", "grid": m.get("grid"), "quantities": list(self.quantities),
-                "fill": m.get("fill"), "outside": self.outside, "forced": self.force,
-                "built_from": {k: bf.get(k) for k in ("trajectory", "reference",
-                                                      "model_fingerprint", "model_path",
-                                                      "solver", "dof")}}
+        return {
+            "path": None if path is None else str(path),
+            "format": CAL_FORMAT,
+            "kind": "lut",
+            "grid": m.get("grid"),
+            "quantities": list(self.quantities),
+            "fill": m.get("fill"),
+            "outside": self.outside,
+            "forced": self.force,
+            "built_from": {
+                k: bf.get(k)
+                for k in ("trajectory", "reference", "model_fingerprint", "model_path", "solver", "dof")
+            },
+        }
 
     # -- I/O ---------------------------------------------------------------------
     def columns(self):
         """The table's Parquet columns (one row per cell, ix-major)."""
         nx, ny = self.shape
         ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-        cols = {"ix": ix.ravel(), "iy": iy.ravel(),
-                "x_mm": self.origin_mm[0] + (ix.ravel() + 0.5) * self.step_mm[0],
-                "y_mm": self.origin_mm[1] + (iy.ravel() + 0.5) * self.step_mm[1]}
+        cols = {
+            "ix": ix.ravel(),
+            "iy": iy.ravel(),
+            "x_mm": self.origin_mm[0] + (ix.ravel() + 0.5) * self.step_mm[0],
+            "y_mm": self.origin_mm[1] + (iy.ravel() + 0.5) * self.step_mm[1],
+        }
         for q in self.quantities:
             cols[_UNIT[q][0]] = self.err[q].ravel() * _UNIT[q][2]
         cols["count"] = self.count.ravel().astype(np.int64)
@@ -307,11 +347,17 @@ def load_caltable(path, outside=None, force=False):
     names = ["ix", "iy", "count", "filled"] + [c for q in qs for c in _UNIT[q][:2]]
     cols, _ = read_columns(path, names, CAL_FORMAT)
     if len(cols["ix"]) != nx * ny:
-        raise FormatError(f"expected {nx} x {ny} = {nx * ny} cells (grid.shape); got "
-                          f"{len(cols['ix'])} rows", path=path)
+        raise FormatError(
+            f"expected {nx} x {ny} = {nx * ny} cells (grid.shape); got {len(cols['ix'])} rows", path=path
+        )
     ix, iy = cols["ix"].astype(np.int64), cols["iy"].astype(np.int64)
-    if ix.min() < 0 or iy.min() < 0 or ix.max() >= nx or iy.max() >= ny or len(
-            np.unique(ix * ny + iy)) != nx * ny:
+    if (
+        ix.min() < 0
+        or iy.min() < 0
+        or ix.max() >= nx
+        or iy.max() >= ny
+        or len(np.unique(ix * ny + iy)) != nx * ny
+    ):
         raise FormatError("ix, iy must name each cell of the grid once", path=path, column="ix")
 
     def grid_of(values, dtype=float):
@@ -322,12 +368,19 @@ def load_caltable(path, outside=None, force=False):
     err = {q: grid_of(cols[_UNIT[q][0]]) / _UNIT[q][2] for q in qs}
     std = {q: grid_of(cols[_UNIT[q][1]]) / _UNIT[q][2] for q in qs}
     policy = meta.get("outside", "invalid") if outside is None else outside
-    return CalTable(origin_mm=np.asarray(grid["origin_mm"], float),
-                    step_mm=np.asarray(grid["step_mm"], float), periodic=bool(grid["periodic"]),
-                    pitch_mm=float(grid["pitch_mm"]), err=err, std=std,
-                    count=grid_of(cols["count"], np.int64),
-                    filled=grid_of(cols["filled"].astype(bool), bool), meta=meta,
-                    outside=policy, force=bool(force))
+    return CalTable(
+        origin_mm=np.asarray(grid["origin_mm"], float),
+        step_mm=np.asarray(grid["step_mm"], float),
+        periodic=bool(grid["periodic"]),
+        pitch_mm=float(grid["pitch_mm"]),
+        err=err,
+        std=std,
+        count=grid_of(cols["count"], np.int64),
+        filled=grid_of(cols["filled"].astype(bool), bool),
+        meta=meta,
+        outside=policy,
+        force=bool(force),
+    )
 
 
 # -- building ------------------------------------------------------------------------
@@ -343,7 +396,7 @@ def _traj_source(trajectory):
         def batches(names):
             n = len(trajectory)
             for i in range(0, n, _BATCH):
-                yield {k: np.asarray(trajectory.columns[k])[i: i + _BATCH] for k in names}
+                yield {k: np.asarray(trajectory.columns[k])[i : i + _BATCH] for k in names}
 
         return meta, batches, "<trajectory>", set(trajectory.columns)
     from .io.table import iter_batches, open_table
@@ -363,7 +416,7 @@ def _ref_source(reference):
 
         def batches(names):
             for i in range(0, len(reference), _BATCH):
-                yield {k: np.asarray(ref[k])[i: i + _BATCH] for k in names}
+                yield {k: np.asarray(ref[k])[i : i + _BATCH] for k in names}
 
         return reference.layout.to_dict(), batches, "<log>", set(ref)
     from .io.table import iter_batches, open_table
@@ -392,9 +445,12 @@ def _joined(traj_batches, ref_batches, traj_label, ref_label):
         d = np.diff(np.concatenate([[last_t], t]))
         if np.any(~(d > 0)):
             i = int(np.flatnonzero(~(d > 0))[0])
-            raise InputError(f"t_s must increase; got {float(t[i])!r} after "
-                             f"{float(last_t if i == 0 else t[i - 1])!r}", path=traj_label,
-                             row=row0 + i + 1, column="t_s")
+            raise InputError(
+                f"t_s must increase; got {float(t[i])!r} after {float(last_t if i == 0 else t[i - 1])!r}",
+                path=traj_label,
+                row=row0 + i + 1,
+                column="t_s",
+            )
         last_t = t[-1]
         tol = 1e-9 + 1e-12 * np.abs(t)
         while not exhausted and (buf is None or buf["t_s"][-1] < t[-1] - tol[-1]):
@@ -413,12 +469,15 @@ def _joined(traj_batches, ref_batches, traj_label, ref_label):
             pick, ok = np.zeros(len(t), np.int64), np.zeros(len(t), bool)
         if not ok.all():
             i = int(np.flatnonzero(~ok)[0])
-            raise InputError(f"no reference sample at t_s = {float(t[i])!r} in {ref_label}; "
-                             "calibrate needs the log the trajectory was estimated from",
-                             path=traj_label,
-                             row=row0 + i + 1, column="t_s")
+            raise InputError(
+                f"no reference sample at t_s = {float(t[i])!r} in {ref_label}; "
+                "calibrate needs the log the trajectory was estimated from",
+                path=traj_label,
+                row=row0 + i + 1,
+                column="t_s",
+            )
         yield tb, {k: v[pick] for k, v in buf.items()}
-        buf = {k: v[pick[-1]:] for k, v in buf.items()}
+        buf = {k: v[pick[-1] :] for k, v in buf.items()}
         row0 += len(t)
 
 
@@ -468,8 +527,16 @@ def _fill_nearest(values, empty, periodic):
     return out
 
 
-def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
-              min_count=DEFAULT_MIN_COUNT, fill="none", outside="invalid"):
+def build_lut(
+    trajectory,
+    reference,
+    *,
+    cell_mm=1.0,
+    periodic=False,
+    min_count=DEFAULT_MIN_COUNT,
+    fill="none",
+    outside="invalid",
+):
     """Build a calibration table from a trajectory and its reference; return a :class:`CalTable`.
 
     Parameters
@@ -490,26 +557,30 @@ def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
     if fill not in FILL_RULES:
         raise InputError(f"fill must be one of {', '.join(FILL_RULES)}; got {fill!r}")
     if outside not in OUTSIDE_POLICIES:
-        raise InputError(f"outside policy must be one of {', '.join(OUTSIDE_POLICIES)}; "
-                         f"got {outside!r}")
+        raise InputError(f"outside policy must be one of {', '.join(OUTSIDE_POLICIES)}; got {outside!r}")
     meta, traj_batches, traj_label, traj_cols = _traj_source(trajectory)
     if "layout" not in meta or "model" not in meta:
-        raise FormatError("trajectory metadata has no layout or model (not written by magpipe "
-                          "estimate?)", path=traj_label)
+        raise FormatError(
+            "trajectory metadata has no layout or model (not written by magpipe estimate?)", path=traj_label
+        )
     lay = Layout.from_dict(meta["layout"], path=f"{traj_label} (layout in metadata)")
     ref_layout, ref_batches, ref_label, ref_cols = _ref_source(reference)
     for c in ("x_mm", "y_mm"):
         if c not in ref_cols:
-            raise InputError(f"the reference log has no column {c}: calibration needs "
-                             "reference positions (interferometer, encoder or simulator truth)",
-                             path=ref_label, column=c)
+            raise InputError(
+                f"the reference log has no column {c}: calibration needs "
+                "reference positions (interferometer, encoder or simulator truth)",
+                path=ref_label,
+                column=c,
+            )
     if _layout_key(ref_layout) != _layout_key(meta["layout"]):
-        raise InputError(f"the log's layout ({ref_layout.get('name')}) is not the one the "
-                         f"trajectory was estimated with ({meta['layout'].get('name')})",
-                         path=ref_label)
+        raise InputError(
+            f"the log's layout ({ref_layout.get('name')}) is not the one the "
+            f"trajectory was estimated with ({meta['layout'].get('name')})",
+            path=ref_label,
+        )
     dof = int(meta.get("settings", {}).get("dof", 2))
-    qs = ["x", "y"] + (["theta"] if dof == 3 and "theta_rad" in ref_cols
-                       and "theta_rad" in traj_cols else [])
+    qs = ["x", "y"] + (["theta"] if dof == 3 and "theta_rad" in ref_cols and "theta_rad" in traj_cols else [])
     est_names = ["t_s", "x_mm", "y_mm", "valid"] + (["theta_rad"] if "theta" in qs else [])
     ref_names = ["t_s", "x_mm", "y_mm"] + (["theta_rad"] if "theta" in qs else [])
 
@@ -527,25 +598,27 @@ def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
                 xy = np.stack([b["x_mm"][ok], b["y_mm"][ok]], axis=1)
                 lo, hi = np.minimum(lo, xy.min(0)), np.maximum(hi, xy.max(0))
         if not np.all(np.isfinite(lo)):
-            raise InputError("the trajectory has no valid sample to calibrate on",
-                             path=traj_label)
+            raise InputError("the trajectory has no valid sample to calibrate on", path=traj_label)
         step = np.array([cell, cell])
         i0 = np.floor(lo / cell)
         origin = i0 * cell
         shape = tuple(int(v) for v in (np.floor(hi / cell) - i0 + 1))
     if shape[0] * shape[1] > MAX_CELLS:
-        raise InputError(f"a {cell:g} mm grid over the run makes {shape[0]} x {shape[1]} cells, "
-                         f"more than {MAX_CELLS:,}; choose a larger --cell-mm")
+        raise InputError(
+            f"a {cell:g} mm grid over the run makes {shape[0]} x {shape[1]} cells, "
+            f"more than {MAX_CELLS:,}; choose a larger --cell-mm"
+        )
 
     # the errors, cell by cell
     stats = _CellStats(shape[0] * shape[1], len(qs))
     n_used = 0
     ss = np.zeros(len(qs))
-    for tb, rb in _joined(traj_batches(est_names), ref_batches(ref_names), traj_label,
-                          ref_label):
-        e = np.stack([rb["x_mm"] - tb["x_mm"], rb["y_mm"] - tb["y_mm"]]
-                     + ([np.angle(np.exp(1j * (rb["theta_rad"] - tb["theta_rad"])))]
-                        if "theta" in qs else []), axis=1)
+    for tb, rb in _joined(traj_batches(est_names), ref_batches(ref_names), traj_label, ref_label):
+        e = np.stack(
+            [rb["x_mm"] - tb["x_mm"], rb["y_mm"] - tb["y_mm"]]
+            + ([np.angle(np.exp(1j * (rb["theta_rad"] - tb["theta_rad"])))] if "theta" in qs else []),
+            axis=1,
+        )
         ok = np.asarray(tb["valid"], bool) & np.all(np.isfinite(e), axis=1)
         u = np.asarray(tb["x_mm"], float)[ok] - origin[0]
         v = np.asarray(tb["y_mm"], float)[ok] - origin[1]
@@ -557,14 +630,16 @@ def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
         n_used += int(ok.sum())
         ss += (e[ok] ** 2).sum(0)
     if n_used == 0:
-        raise InputError("no valid sample of the trajectory has a finite reference",
-                         path=traj_label)
+        raise InputError("no valid sample of the trajectory has a finite reference", path=traj_label)
     count = stats.n.reshape(shape).astype(np.int64)
     empty = count < int(min_count)
     if empty.all():
-        raise InputError(f"no cell holds {min_count} valid samples ({n_used} samples over "
-                         f"{shape[0]} x {shape[1]} cells): lower --min-count or enlarge "
-                         "--cell-mm", path=traj_label)
+        raise InputError(
+            f"no cell holds {min_count} valid samples ({n_used} samples over "
+            f"{shape[0]} x {shape[1]} cells): lower --min-count or enlarge "
+            "--cell-mm",
+            path=traj_label,
+        )
     err, std = {}, {}
     with np.errstate(invalid="ignore", divide="ignore"):
         for k, q in enumerate(qs):
@@ -581,22 +656,30 @@ def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
     table_meta = {
         "format": CAL_FORMAT,
         "kind": "lut",
-        "grid": {"origin_mm": [float(v) for v in origin], "step_mm": [float(v) for v in step],
-                 "shape": [int(shape[0]), int(shape[1])], "periodic": bool(periodic),
-                 "pitch_mm": float(lay.pitch_mm), "cell_centre": "origin + (i + 0.5) * step",
-                 "index": "row ix * shape[1] + iy: ix along x, iy along y"},
+        "grid": {
+            "origin_mm": [float(v) for v in origin],
+            "step_mm": [float(v) for v in step],
+            "shape": [int(shape[0]), int(shape[1])],
+            "periodic": bool(periodic),
+            "pitch_mm": float(lay.pitch_mm),
+            "cell_centre": "origin + (i + 0.5) * step",
+            "index": "row ix * shape[1] + iy: ix along x, iy along y",
+        },
         "quantities": qs,
         "error": "reference - estimate; apply as estimate + error",
         "min_count": int(min_count),
         "fill": fill,
         "outside": outside,
         "interpolation": "bilinear between cell centres (scipy RegularGridInterpolator), "
-                         "constant over the outer half of border cells; none where it touches "
-                         "an empty cell",
+        "constant over the outer half of border cells; none where it touches "
+        "an empty cell",
         "built_from": {
-            "trajectory": traj_label, "reference": ref_label,
+            "trajectory": traj_label,
+            "reference": ref_label,
             "model_fingerprint": meta.get("model", {}).get("fingerprint"),
-            "model_path": meta.get("model_path"), "solver": meta.get("solver"), "dof": dof,
+            "model_path": meta.get("model_path"),
+            "solver": meta.get("solver"),
+            "dof": dof,
             "layout": meta["layout"],
         },
         "stats": {
@@ -605,18 +688,32 @@ def build_lut(trajectory, reference, *, cell_mm=1.0, periodic=False,
             "cells_empty": int(empty.sum()),
             "cells_filled": int(filled.sum()),
             "error_rms": {q: float(rms[k] * scale[q]) for k, q in enumerate(qs)},
-            "table_rms": {q: float(np.sqrt(np.average(
-                stats.mean[:, k].reshape(shape)[full] ** 2, weights=count[full])) * scale[q])
-                for k, q in enumerate(qs)},
-            "spread_rms": {q: float(np.sqrt(
-                stats.m2[:, k].reshape(shape)[full].sum() / count[full].sum()) * scale[q])
-                for k, q in enumerate(qs)},
+            "table_rms": {
+                q: float(
+                    np.sqrt(np.average(stats.mean[:, k].reshape(shape)[full] ** 2, weights=count[full]))
+                    * scale[q]
+                )
+                for k, q in enumerate(qs)
+            },
+            "spread_rms": {
+                q: float(np.sqrt(stats.m2[:, k].reshape(shape)[full].sum() / count[full].sum()) * scale[q])
+                for k, q in enumerate(qs)
+            },
             "units": "um for x and y, urad for theta",
         },
     }
-    return CalTable(origin_mm=origin, step_mm=step, periodic=bool(periodic),
-                    pitch_mm=float(lay.pitch_mm), err=err, std=std, count=count,
-                    filled=filled, meta=table_meta, outside=outside)
+    return CalTable(
+        origin_mm=origin,
+        step_mm=step,
+        periodic=bool(periodic),
+        pitch_mm=float(lay.pitch_mm),
+        err=err,
+        std=std,
+        count=count,
+        filled=filled,
+        meta=table_meta,
+        outside=outside,
+    )
 
 
 # -- entry points --------------------------------------------------------------------
@@ -633,24 +730,43 @@ class CalResult:
         m = self.table.meta
         g, st = m["grid"], m["stats"]
         step = g["step_mm"][0]
-        lines = [f"lut: {g['shape'][0]} x {g['shape'][1]} cells of {step:.4g} mm"
-                 + (" folded into one pitch" if g["periodic"] else "")
-                 + f", {st['samples']} valid samples, {st['cells'] - st['cells_empty']} cells "
-                 f"with >= {m['min_count']} samples, {st['cells_empty']} empty"
-                 + (f" ({st['cells_filled']} filled from the nearest)" if st["cells_filled"]
-                    else " (outside the table)")
-                 + (f" -> {self.output}" if self.output else "")]
+        lines = [
+            f"lut: {g['shape'][0]} x {g['shape'][1]} cells of {step:.4g} mm"
+            + (" folded into one pitch" if g["periodic"] else "")
+            + f", {st['samples']} valid samples, {st['cells'] - st['cells_empty']} cells "
+            f"with >= {m['min_count']} samples, {st['cells_empty']} empty"
+            + (
+                f" ({st['cells_filled']} filled from the nearest)"
+                if st["cells_filled"]
+                else " (outside the table)"
+            )
+            + (f" -> {self.output}" if self.output else "")
+        ]
         for q in m["quantities"]:
             u = "urad" if q == "theta" else "um"
-            lines.append(f"  {q}: error rms {st['error_rms'][q]:.3g} {u}, tabulated "
-                         f"{st['table_rms'][q]:.3g} {u}, spread within cells "
-                         f"{st['spread_rms'][q]:.3g} {u}")
+            lines.append(
+                f"  {q}: error rms {st['error_rms'][q]:.3g} {u}, tabulated "
+                f"{st['table_rms'][q]:.3g} {u}, spread within cells "
+                f"{st['spread_rms'][q]:.3g} {u}"
+            )
         return "\n".join(lines)
 
 
-def calibrate(trajectory, reference, output, *, kind="lut", cell_mm=1.0, periodic=False,
-              min_count=None, fill="none", outside="invalid", model=None,
-              map_step_mm=None, smooth="auto"):
+def calibrate(
+    trajectory,
+    reference,
+    output,
+    *,
+    kind="lut",
+    cell_mm=1.0,
+    periodic=False,
+    min_count=None,
+    fill="none",
+    outside="invalid",
+    model=None,
+    map_step_mm=None,
+    smooth="auto",
+):
     """Build a calibration and write it: a table (``lut``) or a field-mapped model (``field``).
 
     ``lut`` needs ``trajectory`` (estimated from ``reference``) and writes a Parquet table;
@@ -668,17 +784,26 @@ def calibrate(trajectory, reference, output, *, kind="lut", cell_mm=1.0, periodi
 
         if model is None:
             raise InputError("field calibration needs the model to map (--model)")
-        return calibrate_field(reference, model, output,
-                               step_mm=DEFAULT_STEP_MM if map_step_mm is None else map_step_mm,
-                               smooth=smooth, min_count=MAP_MIN if min_count is None
-                               else min_count)
+        return calibrate_field(
+            reference,
+            model,
+            output,
+            step_mm=DEFAULT_STEP_MM if map_step_mm is None else map_step_mm,
+            smooth=smooth,
+            min_count=MAP_MIN if min_count is None else min_count,
+        )
     if trajectory is None:
-        raise InputError("a calibration table needs the trajectory estimated from the "
-                         "reference log")
+        raise InputError("a calibration table needs the trajectory estimated from the reference log")
     check_not_input(output, [trajectory, reference])
-    table = build_lut(trajectory, reference, cell_mm=cell_mm, periodic=periodic,
-                      min_count=DEFAULT_MIN_COUNT if min_count is None else min_count,
-                      fill=fill, outside=outside)
+    table = build_lut(
+        trajectory,
+        reference,
+        cell_mm=cell_mm,
+        periodic=periodic,
+        min_count=DEFAULT_MIN_COUNT if min_count is None else min_count,
+        fill=fill,
+        outside=outside,
+    )
     if output is not None:
         table.save(output)
     return CalResult(table, None if output is None else str(output))
@@ -696,9 +821,11 @@ class ApplyResult:
     valid: int
 
     def summary(self):
-        return (f"applied the table to {self.samples} samples: {self.corrected} corrected, "
-                f"{self.outside} outside the table ({self.invalidated} marked invalid), "
-                f"{self.valid} valid -> {self.output}")
+        return (
+            f"applied the table to {self.samples} samples: {self.corrected} corrected, "
+            f"{self.outside} outside the table ({self.invalidated} marked invalid), "
+            f"{self.valid} valid -> {self.output}"
+        )
 
 
 def apply_cal(trajectory, caltable, output, *, outside=None, force=False):
@@ -736,8 +863,10 @@ def apply_cal(trajectory, caltable, output, *, outside=None, force=False):
             invalidated += int((was & ~out["valid"]).sum())
             valid += int(out["valid"].sum())
             w.write(out)
-        w.footer = {"caltable": {**cal.describe(caltable),
-                                 "applied": {"samples": n, "corrected": corrected,
-                                             "outside": off, "invalidated": invalidated}}}
+        w.footer = {
+            "caltable": {
+                **cal.describe(caltable),
+                "applied": {"samples": n, "corrected": corrected, "outside": off, "invalidated": invalidated},
+            }
+        }
     return ApplyResult(str(output), n, corrected, off, invalidated, valid)
-

@@ -91,53 +91,130 @@ def _terminate(signum, frame):
 @click.argument("raw")
 @click.option("--layout", "layout", required=True, help="Layout JSON or built-in name (kawato3, linear4).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
-@click.option("--map", "maps", multiple=True, metavar="CHANNEL=COLUMN",
-              help="Read a channel (or x_mm, y_mm, theta_rad) from another column; repeatable.")
+@click.option(
+    "--map",
+    "maps",
+    multiple=True,
+    metavar="CHANNEL=COLUMN",
+    help="Read a channel (or x_mm, y_mm, theta_rad) from another column; repeatable.",
+)
 @click.option("--time-col", default=None, help="Time column (default t_s, t, time or timestamp).")
 @click.option("--time-unit", default="s", show_default=True, help="Unit of the time column: s, ms, us or ns.")
-@click.option("--scale", default=1.0, show_default=True, type=float,
-              help="Multiply readings by this to get volts (0.001 for mV).")
+@click.option(
+    "--scale",
+    default=1.0,
+    show_default=True,
+    type=float,
+    help="Multiply readings by this to get volts (0.001 for mV).",
+)
 def ingest(raw, layout, output, maps, time_col, time_unit, scale):
     """Convert a raw CSV, Parquet or MCAP Hall log (or - for stdin) into a magpipe log."""
     from .ingest import ingest as run
 
-    res = run(raw, layout, output, mapping=_mapping(maps), time_col=time_col,
-              time_unit=time_unit, scale=scale)
+    res = run(
+        raw, layout, output, mapping=_mapping(maps), time_col=time_col, time_unit=time_unit, scale=scale
+    )
     _say(res.summary())
 
 
 @main.command()
 @click.option("--layout", default="kawato3", show_default=True, help="Layout JSON or built-in name.")
-@click.option("--trajectory", default="zigzag", show_default=True,
-              help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet of t_s, x_mm, y_mm[, theta_rad].")
+@click.option(
+    "--trajectory",
+    default="zigzag",
+    show_default=True,
+    help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet "
+    "of t_s, x_mm, y_mm[, theta_rad].",
+)
 @click.option("--rate", "rate_hz", default=800.0, show_default=True, help="Sampling rate, Hz.")
 @click.option("--duration", "duration_s", default=10.0, show_default=True, help="Length, s.")
 @click.option("--seed", default=1, show_default=True, help="Seed of the run's noise.")
-@click.option("--sensor-seed", default=0, show_default=True,
-              help="Seed of the sensors' imperfections (the same platen across runs).")
-@click.option("--field", "field_kind", type=click.Choice(["fourier", "halbach"]), default="fourier",
-              show_default=True, help="Fourier model or physical Halbach matrix (magpylib).")
-@click.option("--basis", type=click.Choice(["separable", "full"]), default="separable",
-              show_default=True, help="Fourier field: basis.")
+@click.option(
+    "--sensor-seed",
+    default=0,
+    show_default=True,
+    help="Seed of the sensors' imperfections (the same platen across runs).",
+)
+@click.option(
+    "--field",
+    "field_kind",
+    type=click.Choice(["fourier", "halbach"]),
+    default="fourier",
+    show_default=True,
+    help="Fourier model or physical Halbach matrix (magpylib).",
+)
+@click.option(
+    "--basis",
+    type=click.Choice(["separable", "full"]),
+    default="separable",
+    show_default=True,
+    help="Fourier field: basis.",
+)
 @click.option("--harmonics", default="1,5", show_default=True, help="Fourier field: harmonics.")
-@click.option("--amplitude-v", default=0.4, show_default=True, help="Fourier field: fundamental amplitude, V.")
+@click.option(
+    "--amplitude-v", default=0.4, show_default=True, help="Fourier field: fundamental amplitude, V."
+)
 @click.option("--noise-mv", default=1.0, show_default=True, help="White reading noise, mV rms.")
 @click.option("--offset-mv", default=0.0, show_default=True, help="Channel offsets, mV (1 sigma).")
 @click.option("--gain-error", default=0.0, show_default=True, help="Relative gain errors (1 sigma).")
-@click.option("--misalign-deg", default=0.0, show_default=True, help="Sensor axis misalignment, deg (1 sigma).")
-@click.option("--sensor-pos-error-mm", default=0.0, show_default=True,
-              help="Sensor position errors on the platen, mm (1 sigma).")
+@click.option(
+    "--misalign-deg", default=0.0, show_default=True, help="Sensor axis misalignment, deg (1 sigma)."
+)
+@click.option(
+    "--sensor-pos-error-mm",
+    default=0.0,
+    show_default=True,
+    help="Sensor position errors on the platen, mm (1 sigma).",
+)
 @click.option("--pitches", default=12, show_default=True, help="Halbach: array size in pitches.")
-@click.option("--gap-mm", default=None, type=float, help="Halbach: air gap, mm (default: the layout's).")
-@click.option("--remanence-spread", default=0.0, show_default=True, help="Halbach: per-magnet remanence spread (0.01 = 1%).")
-@click.option("--direction-error-deg", default=0.0, show_default=True, help="Halbach: magnetization direction error, deg.")
-@click.option("--magnet-pos-error-mm", default=0.0, show_default=True, help="Halbach: magnet position error, mm.")
+@click.option(
+    "--gap-mm",
+    default=None,
+    type=float,
+    help="Air gap, mm (Fourier: the truth moved there by the Laplace decay; Halbach: the "
+    "array's gap); adds a z_mm column. Default: the layout's.",
+)
+@click.option(
+    "--remanence-spread",
+    default=0.0,
+    show_default=True,
+    help="Halbach: per-magnet remanence spread (0.01 = 1%).",
+)
+@click.option(
+    "--direction-error-deg",
+    default=0.0,
+    show_default=True,
+    help="Halbach: magnetization direction error, deg.",
+)
+@click.option(
+    "--magnet-pos-error-mm", default=0.0, show_default=True, help="Halbach: magnet position error, mm."
+)
 @click.option("--magnet-seed", default=0, show_default=True, help="Halbach: seed of the fabrication errors.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
-def simulate(layout, trajectory, rate_hz, duration_s, seed, sensor_seed, field_kind, basis, harmonics,
-             amplitude_v, noise_mv, offset_mv, gain_error, misalign_deg, sensor_pos_error_mm,
-             pitches, gap_mm, remanence_spread, direction_error_deg, magnet_pos_error_mm,
-             magnet_seed, output):
+def simulate(
+    layout,
+    trajectory,
+    rate_hz,
+    duration_s,
+    seed,
+    sensor_seed,
+    field_kind,
+    basis,
+    harmonics,
+    amplitude_v,
+    noise_mv,
+    offset_mv,
+    gain_error,
+    misalign_deg,
+    sensor_pos_error_mm,
+    pitches,
+    gap_mm,
+    remanence_spread,
+    direction_error_deg,
+    magnet_pos_error_mm,
+    magnet_seed,
+    output,
+):
     """Simulate a Hall log with the truth in its reference columns."""
     import math
 
@@ -149,20 +226,43 @@ def simulate(layout, trajectory, rate_hz, duration_s, seed, sensor_seed, field_k
     hs = _harmonics(harmonics)
     if hs == "auto":
         raise click.BadParameter("simulate needs explicit harmonics", param_hint="--harmonics")
-    imp = Imperfections(noise_v=noise_mv * 1e-3, offset_v=offset_mv * 1e-3, gain=gain_error,
-                        misalign_rad=math.radians(misalign_deg), position_mm=sensor_pos_error_mm)
+    imp = Imperfections(
+        noise_v=noise_mv * 1e-3,
+        offset_v=offset_mv * 1e-3,
+        gain=gain_error,
+        misalign_rad=math.radians(misalign_deg),
+        position_mm=sensor_pos_error_mm,
+    )
     halbach = None
     if field_kind == "halbach":
         from .field.halbach import HalbachConfig
 
-        halbach = HalbachConfig(pitch_mm=lay.pitch_mm, magnet_mm=lay.pitch_mm / 4, n_pitches=pitches,
-                                gap_mm=lay.gap_mm if gap_mm is None else gap_mm,
-                                remanence_spread=remanence_spread,
-                                direction_error_deg=direction_error_deg,
-                                position_error_mm=magnet_pos_error_mm, seed=magnet_seed)
-    res = run(lay, output, trajectory=trajectory, rate_hz=rate_hz, duration_s=duration_s,
-              seed=seed, sensor_seed=sensor_seed, field=field_kind, basis=basis, harmonics=hs, amplitude_v=amplitude_v,
-              imperfections=imp, halbach=halbach)
+        halbach = HalbachConfig(
+            pitch_mm=lay.pitch_mm,
+            magnet_mm=lay.pitch_mm / 4,
+            n_pitches=pitches,
+            gap_mm=lay.gap_mm if gap_mm is None else gap_mm,
+            remanence_spread=remanence_spread,
+            direction_error_deg=direction_error_deg,
+            position_error_mm=magnet_pos_error_mm,
+            seed=magnet_seed,
+        )
+    res = run(
+        lay,
+        output,
+        trajectory=trajectory,
+        rate_hz=rate_hz,
+        duration_s=duration_s,
+        seed=seed,
+        sensor_seed=sensor_seed,
+        gap_mm=gap_mm,
+        field=field_kind,
+        basis=basis,
+        harmonics=hs,
+        amplitude_v=amplitude_v,
+        imperfections=imp,
+        halbach=halbach,
+    )
     _say(res.summary())
 
 
@@ -170,17 +270,28 @@ def simulate(layout, trajectory, rate_hz, duration_s, seed, sensor_seed, field_k
 @click.argument("log", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Model JSON to write.")
 @click.option("--harmonics", default="1,5", show_default=True, help=HARMONICS_HELP)
-@click.option("--terms", "basis", type=click.Choice(["separable", "full", "auto"]), default="separable",
-              show_default=True, help="Basis: the seeds' separable form, the full 2D series, or auto.")
+@click.option(
+    "--terms",
+    "basis",
+    type=click.Choice(["separable", "full", "auto"]),
+    default="separable",
+    show_default=True,
+    help="Basis: the seeds' separable form, the full 2D series, or auto.",
+)
 @click.option("--gap-mm", default=None, type=float, help="Air gap the fit holds at (default: the layout's).")
-def fit(log, output, harmonics, basis, gap_mm):
+@click.option(
+    "--shared",
+    is_flag=True,
+    help="One field map of the array with per-channel gain and offset and per-sensor "
+    "misalignment and position error (transfers to other layouts).",
+)
+def fit(log, output, harmonics, basis, gap_mm, shared):
     """Fit the field model to a log's reference positions (batch least squares)."""
     from .fit import fit as run
 
-    res = run(log, output, basis=basis, harmonics=_harmonics(harmonics), gap_mm=gap_mm)
+    res = run(log, output, basis=basis, harmonics=_harmonics(harmonics), gap_mm=gap_mm, shared=shared)
     click.echo(res.summary())
 
 
-from . import cli_estimate  # noqa: E402,F401
-from . import cli_report  # noqa: E402,F401
-from . import cli_calibrate  # noqa: E402,F401
+# the other commands live in their own modules and register on `main`
+from . import cli_calibrate, cli_estimate, cli_report  # noqa: E402,F401

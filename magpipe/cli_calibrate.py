@@ -21,34 +21,84 @@ def _smooth(value):
 
 @main.command()
 @click.argument("traj", required=False, type=click.Path(dir_okay=False))
-@click.option("--reference", required=True, type=click.Path(dir_okay=False),
-              help="The log (with reference columns) the trajectory was estimated from.")
-@click.option("--kind", type=click.Choice(["lut", "field"]), default="lut", show_default=True,
-              help="lut: a 2D table of the position error; field: residual maps of the field "
-                   "added to --model.")
+@click.option(
+    "--reference",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="The log (with reference columns) the trajectory was estimated from.",
+)
+@click.option(
+    "--kind",
+    type=click.Choice(["lut", "field"]),
+    default="lut",
+    show_default=True,
+    help="lut: a 2D table of the position error; field: residual maps of the field added to --model.",
+)
 @click.option("--cell-mm", default=1.0, show_default=True, help="lut: cell size, mm.")
 @click.option("--periodic", is_flag=True, help="lut: fold the positions into one pitch.")
-@click.option("--min-count", type=int, default=None,
-              help="Fewest samples in a cell for it to count (lut: valid samples per cell, "
-                   "default 5; field: samples of a sensor per map cell, default 2).")
-@click.option("--fill", type=click.Choice(["none", "nearest"]), default="none", show_default=True,
-              help="lut: empty cells stay outside the table (none) or take the nearest "
-                   "non-empty cell's value (nearest, marked filled).")
-@click.option("--outside", type=click.Choice(["invalid", "clamp"]), default="invalid",
-              show_default=True,
-              help="lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
-                   "edge value); both set flag 64.")
-@click.option("--model", "model_path", type=click.Path(dir_okay=False), default=None,
-              help="field: the model JSON to add residual maps to.")
-@click.option("--map-step-mm", default=2.0, show_default=True,
-              help="field: knot spacing of the cubic B-spline maps, mm.")
-@click.option("--smooth", default="auto", show_default=True,
-              help="field: curvature penalty weight (relative to the data), or auto "
-                   "(chosen by held-out residual).")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="lut: table Parquet to write; field: model JSON to write.")
-def calibrate(traj, reference, kind, cell_mm, periodic, min_count, fill, outside, model_path,
-              map_step_mm, smooth, output):
+@click.option(
+    "--min-count",
+    type=int,
+    default=None,
+    help="Fewest samples in a cell for it to count (lut: valid samples per cell, "
+    "default 5; field: samples of a sensor per map cell, default 2).",
+)
+@click.option(
+    "--fill",
+    type=click.Choice(["none", "nearest"]),
+    default="none",
+    show_default=True,
+    help="lut: empty cells stay outside the table (none) or take the nearest "
+    "non-empty cell's value (nearest, marked filled).",
+)
+@click.option(
+    "--outside",
+    type=click.Choice(["invalid", "clamp"]),
+    default="invalid",
+    show_default=True,
+    help="lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
+    "edge value); both set flag 64.",
+)
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="field: the model JSON to add residual maps to.",
+)
+@click.option(
+    "--map-step-mm",
+    default=2.0,
+    show_default=True,
+    help="field: knot spacing of the cubic B-spline maps, mm.",
+)
+@click.option(
+    "--smooth",
+    default="auto",
+    show_default=True,
+    help="field: curvature penalty weight (relative to the data), or auto (chosen by held-out residual).",
+)
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="lut: table Parquet to write; field: model JSON to write.",
+)
+def calibrate(
+    traj,
+    reference,
+    kind,
+    cell_mm,
+    periodic,
+    min_count,
+    fill,
+    outside,
+    model_path,
+    map_step_mm,
+    smooth,
+    output,
+):
     """Build a calibration from a run with a reference: a 2D error table or field maps.
 
     \b
@@ -58,13 +108,25 @@ def calibrate(traj, reference, kind, cell_mm, periodic, min_count, fill, outside
     from .calibrate import calibrate as run
 
     if kind == "lut" and traj is None:
-        raise click.UsageError("calibrate --kind lut needs TRAJ, the trajectory estimated "
-                               "from the reference log")
+        raise click.UsageError(
+            "calibrate --kind lut needs TRAJ, the trajectory estimated from the reference log"
+        )
     if kind == "field" and model_path is None:
         raise click.UsageError("calibrate --kind field needs --model, the model to map")
-    res = run(traj, reference, output, kind=kind, cell_mm=cell_mm, periodic=periodic,
-              min_count=min_count, fill=fill, outside=outside, model=model_path,
-              map_step_mm=map_step_mm, smooth=_smooth(smooth))
+    res = run(
+        traj,
+        reference,
+        output,
+        kind=kind,
+        cell_mm=cell_mm,
+        periodic=periodic,
+        min_count=min_count,
+        fill=fill,
+        outside=outside,
+        model=model_path,
+        map_step_mm=map_step_mm,
+        smooth=_smooth(smooth),
+    )
     if kind == "field" and traj is not None:
         _say(f"note: --kind field fits the maps at the reference poses; {traj} is not used")
     _say(res.summary())
@@ -72,15 +134,31 @@ def calibrate(traj, reference, kind, cell_mm, periodic, min_count, fill, outside
 
 @main.command("apply-cal")
 @click.argument("traj", type=click.Path(dir_okay=False))
-@click.option("--caltable", required=True, type=click.Path(dir_okay=False),
-              help="Calibration table written by `calibrate --kind lut`.")
-@click.option("--outside", type=click.Choice(["invalid", "clamp"]), default=None,
-              help="Beyond the table's edges: valid=false (invalid) or the edge value (clamp); "
-                   "default: the table's policy.")
-@click.option("--force", is_flag=True,
-              help="Apply even to a run of another model or layout, or an already corrected one.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="Corrected trajectory Parquet to write.")
+@click.option(
+    "--caltable",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Calibration table written by `calibrate --kind lut`.",
+)
+@click.option(
+    "--outside",
+    type=click.Choice(["invalid", "clamp"]),
+    default=None,
+    help="Beyond the table's edges: valid=false (invalid) or the edge value (clamp); "
+    "default: the table's policy.",
+)
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Apply even to a run of another model or layout, or an already corrected one.",
+)
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Corrected trajectory Parquet to write.",
+)
 def apply_cal(traj, caltable, outside, force, output):
     """Correct a trajectory with a calibration table (bilinear, never extrapolated)."""
     from .calibrate import apply_cal as run

@@ -34,12 +34,27 @@ def _progress_bar(quiet, label):
 
 @main.command()
 @click.argument("log", type=click.Path(dir_okay=False))
-@click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
-              help="Model JSON written by `fit` (or `calibrate --kind field`).")
-@click.option("--solver", type=click.Choice(["nls", "glsdc", "ekf", "ukf"]), default="nls",
-              show_default=True, help="nls: per-sample LM; glsdc: Kawato-Kim; ekf/ukf: Kalman filters.")
-@click.option("--dof", type=click.Choice(["2", "3"]), default="2", show_default=True,
-              help="2: x, y with theta held; 3: x, y, theta.")
+@click.option(
+    "--model",
+    "model_path",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Model JSON written by `fit` (or `calibrate --kind field`).",
+)
+@click.option(
+    "--solver",
+    type=click.Choice(["nls", "glsdc", "ekf", "ukf"]),
+    default="nls",
+    show_default=True,
+    help="nls: per-sample LM; glsdc: Kawato-Kim; ekf/ukf: Kalman filters.",
+)
+@click.option(
+    "--dof",
+    type=click.Choice(["2", "3"]),
+    default="2",
+    show_default=True,
+    help="2: x, y with theta held; 3: x, y, theta.",
+)
 @click.option("--theta-rad", default=0.0, show_default=True, help="Theta held when --dof 2, rad.")
 @click.option("--start-x-mm", type=float, default=None, help="Approximate start x (chooses the pitch).")
 @click.option("--start-y-mm", type=float, default=None, help="Approximate start y (chooses the pitch).")
@@ -48,39 +63,99 @@ def _progress_bar(quiet, label):
 @click.option("--ukf-alpha", default=0.5, show_default=True, help="ukf: sigma-point spread alpha.")
 @click.option("--ukf-beta", default=2.0, show_default=True, help="ukf: beta (2 for Gaussian).")
 @click.option("--ukf-kappa", default=0.0, show_default=True, help="ukf: kappa.")
-@click.option("--estimate-amplitude", is_flag=True,
-              help="ekf/ukf: field amplitudes A, B as states (the patent's formulation).")
-@click.option("--huber", default=0.0, show_default=True,
-              help="nls/glsdc: Huber threshold in sigmas for a robust loss (0: off).")
-@click.option("--noise-mv", type=float, default=None,
-              help="Reading noise, mV rms (default: the model's fit residual per channel).")
+@click.option(
+    "--estimate-amplitude",
+    is_flag=True,
+    help="ekf/ukf: field amplitudes A, B as states (the patent's formulation).",
+)
+@click.option(
+    "--huber",
+    default=0.0,
+    show_default=True,
+    help="nls/glsdc: Huber threshold in sigmas for a robust loss (0: off).",
+)
+@click.option(
+    "--noise-mv",
+    type=float,
+    default=None,
+    help="Reading noise, mV rms (default: the model's fit residual per channel).",
+)
 @click.option("--gap-mm", type=float, default=None, help="Air gap to evaluate the model at.")
-@click.option("--caltable", type=click.Path(dir_okay=False), default=None,
-              help="Calibration table to apply to the estimate.")
-@click.option("--caltable-outside", type=click.Choice(["invalid", "clamp"]), default=None,
-              help="Policy beyond the table's edges (default: the table's own).")
+@click.option(
+    "--caltable",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Calibration table to apply to the estimate.",
+)
+@click.option(
+    "--caltable-outside",
+    type=click.Choice(["invalid", "clamp"]),
+    default=None,
+    help="Policy beyond the table's edges (default: the table's own).",
+)
 @click.option("--force", is_flag=True, help="Apply a table built for another model or layout.")
 @click.option("--batch-rows", default=1_000_000, show_default=True, help="Rows per streamed batch.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="Trajectory Parquet to write.")
-def estimate(log, model_path, solver, dof, theta_rad, start_x_mm, start_y_mm, alpha, accel_std,
-             ukf_alpha, ukf_beta, ukf_kappa, estimate_amplitude, huber, noise_mv, gap_mm,
-             caltable, caltable_outside, force, batch_rows, quiet, output):
+@click.option(
+    "-o", "--output", required=True, type=click.Path(dir_okay=False), help="Trajectory Parquet to write."
+)
+def estimate(
+    log,
+    model_path,
+    solver,
+    dof,
+    theta_rad,
+    start_x_mm,
+    start_y_mm,
+    alpha,
+    accel_std,
+    ukf_alpha,
+    ukf_beta,
+    ukf_kappa,
+    estimate_amplitude,
+    huber,
+    noise_mv,
+    gap_mm,
+    caltable,
+    caltable_outside,
+    force,
+    batch_rows,
+    quiet,
+    output,
+):
     """Estimate the trajectory of a log with a solver (absolute, periods counted)."""
     from .estimate import estimate as run
     from .solvers.base import SolverSettings
 
-    settings = SolverSettings(dof=int(dof), theta_rad=theta_rad, start_x_mm=start_x_mm,
-                              start_y_mm=start_y_mm, alpha=alpha, accel_std_mm_s2=accel_std,
-                              ukf_alpha=ukf_alpha, ukf_beta=ukf_beta, ukf_kappa=ukf_kappa,
-                              estimate_amplitude=estimate_amplitude, huber=huber)
+    settings = SolverSettings(
+        dof=int(dof),
+        theta_rad=theta_rad,
+        start_x_mm=start_x_mm,
+        start_y_mm=start_y_mm,
+        alpha=alpha,
+        accel_std_mm_s2=accel_std,
+        ukf_alpha=ukf_alpha,
+        ukf_beta=ukf_beta,
+        ukf_kappa=ukf_kappa,
+        estimate_amplitude=estimate_amplitude,
+        huber=huber,
+    )
     progress, close = _progress_bar(quiet, f"{solver}")
     try:
-        res = run(log, model_path, output, solver, settings,
-                  noise_v=None if noise_mv is None else noise_mv * 1e-3, gap_mm=gap_mm,
-                  caltable=caltable, caltable_outside=caltable_outside, force=force,
-                  progress=progress, batch_rows=batch_rows)
+        res = run(
+            log,
+            model_path,
+            output,
+            solver,
+            settings,
+            noise_v=None if noise_mv is None else noise_mv * 1e-3,
+            gap_mm=gap_mm,
+            caltable=caltable,
+            caltable_outside=caltable_outside,
+            force=force,
+            progress=progress,
+            batch_rows=batch_rows,
+        )
     finally:
         if close:
             close()
@@ -93,13 +168,18 @@ def estimate(log, model_path, solver, dof, theta_rad, start_x_mm, start_y_mm, al
 @click.option("--pitch-mm", type=float, default=None, help="Pitch (default: from the file's layout).")
 @click.option("--zero-x-mm", type=float, default=None, help="Mechanical zero x (default: layout's).")
 @click.option("--zero-y-mm", type=float, default=None, help="Mechanical zero y (default: layout's).")
-@click.option("--ambiguous-rad", default=2.827, show_default=True,
-              help="A jump at least this large (rad, up to pi) is counted as ambiguous.")
+@click.option(
+    "--ambiguous-rad",
+    default=2.827,
+    show_default=True,
+    help="A jump at least this large (rad, up to pi) is counted as ambiguous.",
+)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Parquet to write.")
 def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, output):
     """Count whole pitches crossed in a trajectory of within-pitch phases or positions."""
     from .unwrap import unwrap as run
 
-    res = run(traj, output, pitch_mm=pitch_mm, zero_x_mm=zero_x_mm, zero_y_mm=zero_y_mm,
-              ambiguous_rad=ambiguous_rad)
+    res = run(
+        traj, output, pitch_mm=pitch_mm, zero_x_mm=zero_x_mm, zero_y_mm=zero_y_mm, ambiguous_rad=ambiguous_rad
+    )
     _say(res.summary())

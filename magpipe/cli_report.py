@@ -10,28 +10,84 @@ from .errors import GateFailed
 
 @main.command()
 @click.argument("trajectories", nargs=-1, required=True, type=click.Path(dir_okay=False))
-@click.option("--reference", type=click.Path(dir_okay=False), default=None,
-              help="Log with the true positions (x_mm, y_mm[, theta_rad]), matched by t_s.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
-              help="REPORT.parquet to write: per-sample errors, the metrics in its metadata.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True),
-              default=None, help="SUMMARY.json to write (- for stdout).")
-@click.option("--mcap", type=click.Path(dir_okay=False, allow_dash=True), default=None,
-              help="REPORT.mcap to write for Foxglove (- for stdout).")
-@click.option("--mcap-max-rate", "mcap_max_rate_hz", type=float, default=200.0,
-              show_default=True, help="Decimate the MCAP's streams to at most this rate, Hz.")
-@click.option("--caltable", type=click.Path(dir_okay=False), default=None,
-              help="Calibration table Parquet to add to the MCAP as a foxglove.Grid.")
-@click.option("--plots", type=click.Path(file_okay=False), default=None,
-              help="Folder for PNG plots (created if missing).")
-@click.option("--model", type=click.Path(dir_okay=False), default=None,
-              help="Model JSON for the Cramer-Rao bound (default: the one the estimate used).")
-@click.option("--fail-above-um", type=float, default=None,
-              help="Exit with code 3 when the --metric error of x or y exceeds this, um.")
-@click.option("--metric", type=click.Choice(["max", "rmse", "p95", "p99"]), default="max",
-              show_default=True, help="Error statistic that --fail-above-um gates.")
-def report(trajectories, reference, output, json_path, mcap, mcap_max_rate_hz, caltable,
-           plots, model, fail_above_um, metric):
+@click.option(
+    "--reference",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Log with the true positions (x_mm, y_mm[, theta_rad]), matched by t_s.",
+)
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="REPORT.parquet to write: per-sample errors, the metrics in its metadata.",
+)
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, allow_dash=True),
+    default=None,
+    help="SUMMARY.json to write (- for stdout).",
+)
+@click.option(
+    "--mcap",
+    type=click.Path(dir_okay=False, allow_dash=True),
+    default=None,
+    help="REPORT.mcap to write for Foxglove (- for stdout).",
+)
+@click.option(
+    "--mcap-max-rate",
+    "mcap_max_rate_hz",
+    type=float,
+    default=200.0,
+    show_default=True,
+    help="Decimate the MCAP's streams to at most this rate, Hz.",
+)
+@click.option(
+    "--caltable",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Calibration table Parquet to add to the MCAP as a foxglove.Grid.",
+)
+@click.option(
+    "--plots",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Folder for PNG plots (created if missing).",
+)
+@click.option(
+    "--model",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Model JSON for the Cramer-Rao bound (default: the one the estimate used).",
+)
+@click.option(
+    "--fail-above-um",
+    type=float,
+    default=None,
+    help="Exit with code 3 when the --metric error of x or y exceeds this, um.",
+)
+@click.option(
+    "--metric",
+    type=click.Choice(["max", "rmse", "p95", "p99"]),
+    default="max",
+    show_default=True,
+    help="Error statistic that --fail-above-um gates.",
+)
+def report(
+    trajectories,
+    reference,
+    output,
+    json_path,
+    mcap,
+    mcap_max_rate_hz,
+    caltable,
+    plots,
+    model,
+    fail_above_um,
+    metric,
+):
     """Report a run's accuracy against a reference (or its consistency without one).
 
     Several trajectories are put side by side (e.g. before/after calibration).
@@ -46,10 +102,19 @@ def report(trajectories, reference, output, json_path, mcap, mcap_max_rate_hz, c
         click.echo(res.table(), err=to_stdout)
 
     try:
-        res = run(list(trajectories), output, reference=reference, model=model,
-                  json_path=json_path, mcap=mcap, plots=plots, caltable=caltable,
-                  fail_above_um=fail_above_um, metric=metric,
-                  mcap_max_rate_hz=mcap_max_rate_hz)
+        res = run(
+            list(trajectories),
+            output,
+            reference=reference,
+            model=model,
+            json_path=json_path,
+            mcap=mcap,
+            plots=plots,
+            caltable=caltable,
+            fail_above_um=fail_above_um,
+            metric=metric,
+            mcap_max_rate_hz=mcap_max_rate_hz,
+        )
     except GateFailed as exc:
         show(exc.result)
         raise
@@ -63,26 +128,56 @@ def report(trajectories, reference, output, json_path, mcap, mcap_max_rate_hz, c
 
 @main.command("layout-check")
 @click.argument("layout", type=click.Path(dir_okay=False))
-@click.option("--model", required=True, type=click.Path(dir_okay=False),
-              help="Model JSON whose sensors' world fields and noise to evaluate.")
-@click.option("--dof", type=click.Choice(["2", "3"]), default="2", show_default=True,
-              help="2: x, y (theta held at 0); 3: x, y, theta over --theta-range-deg.")
-@click.option("--grid", "grid_n", type=int, default=24, show_default=True,
-              help="Grid points per pitch axis.")
-@click.option("--theta-range-deg", type=float, default=16.0, show_default=True,
-              help="dof 3: half-range of theta, deg.")
-@click.option("--sigmas", type=float, default=3.0, show_default=True,
-              help="Readings closer than this (noise-weighted norm) count as ambiguous.")
-@click.option("--field-from", default=None, metavar="SENSOR",
-              help="Give sensors the model does not know the field of this model sensor.")
-@click.option("--plots", type=click.Path(file_okay=False), default=None,
-              help="Folder for the bound map PNG (created if missing).")
+@click.option(
+    "--model",
+    required=True,
+    type=click.Path(dir_okay=False),
+    help="Model JSON whose sensors' world fields and noise to evaluate.",
+)
+@click.option(
+    "--dof",
+    type=click.Choice(["2", "3"]),
+    default="2",
+    show_default=True,
+    help="2: x, y (theta held at 0); 3: x, y, theta over --theta-range-deg.",
+)
+@click.option("--grid", "grid_n", type=int, default=24, show_default=True, help="Grid points per pitch axis.")
+@click.option(
+    "--theta-range-deg", type=float, default=16.0, show_default=True, help="dof 3: half-range of theta, deg."
+)
+@click.option(
+    "--sigmas",
+    type=float,
+    default=3.0,
+    show_default=True,
+    help="Readings closer than this (noise-weighted norm) count as ambiguous.",
+)
+@click.option(
+    "--field-from",
+    default=None,
+    metavar="SENSOR",
+    help="Give sensors the model does not know the field of this model sensor.",
+)
+@click.option(
+    "--plots",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Folder for the bound map PNG (created if missing).",
+)
 def layout_check(layout, model, dof, grid_n, theta_range_deg, sigmas, field_from, plots):
     """Check a sensor layout before building it: Cramer-Rao bound and ambiguity over a pitch."""
     from .layout_check import layout_check as run
 
-    res = run(layout, model, dof=int(dof), grid=grid_n, theta_range_deg=theta_range_deg,
-              sigmas=sigmas, field_from=field_from, plots=plots)
+    res = run(
+        layout,
+        model,
+        dof=int(dof),
+        grid=grid_n,
+        theta_range_deg=theta_range_deg,
+        sigmas=sigmas,
+        field_from=field_from,
+        plots=plots,
+    )
     click.echo(res.summary())
     for p in res.plots:
         _say(f"plot: {p}")

@@ -16,16 +16,29 @@ import numpy as np
 from .errors import InputError, ModelError
 from .field.model import load_model
 from .io.log import iter_log
-from .solvers import common as C
 from .screen import StuckScreen
+from .solvers import common as C
 from .solvers.base import SolverSettings, get_solver
 
-__all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT",
-           "check_model_fits_log"]
+__all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT", "check_model_fits_log"]
 
 TRAJ_FORMAT = "magpipe.trajectory/1"
-TRAJ_COLUMNS = ("t_s", "x_mm", "y_mm", "theta_rad", "periods_x", "periods_y", "residual_rms_v",
-                "iterations", "std_x_mm", "std_y_mm", "std_theta_rad", "valid", "flags", "nis")
+TRAJ_COLUMNS = (
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "theta_rad",
+    "periods_x",
+    "periods_y",
+    "residual_rms_v",
+    "iterations",
+    "std_x_mm",
+    "std_y_mm",
+    "std_theta_rad",
+    "valid",
+    "flags",
+    "nis",
+)
 
 
 @dataclass
@@ -62,9 +75,11 @@ class EstimateResult:
     def summary(self):
         ev = ", ".join(f"{k} {v}" for k, v in self.events.items() if v)
         rej = ", ".join(f"{k} {v}" for k, v in self.rejected.items() if v)
-        lines = [f"{self.solver}: {self.samples} samples, {self.valid} valid, "
-                 f"{self.elapsed_s:.2f} s ({self.samples_per_s:,.0f} samples/s)"
-                 + (f" -> {self.output}" if self.output else "")]
+        lines = [
+            f"{self.solver}: {self.samples} samples, {self.valid} valid, "
+            f"{self.elapsed_s:.2f} s ({self.samples_per_s:,.0f} samples/s)"
+            + (f" -> {self.output}" if self.output else "")
+        ]
         if ev:
             lines.append(f"events: {ev}")
         if rej:
@@ -82,20 +97,30 @@ def check_model_fits_log(model, layout, log_path="<log>", model_path="<model>"):
     if tuple(ml.channels) != tuple(layout.channels):
         missing = [c for c in ml.channels if c not in layout.channels]
         extra = [c for c in layout.channels if c not in ml.channels]
-        what = (f"channel {missing[0]} is not in the log" if missing else
-                f"the log has channel {extra[0]} the model does not know" if extra else
-                "the channels are in another order")
-        raise ModelError(f"model {model_path} was fitted for layout {ml.name} "
-                         f"({', '.join(ml.channels)}); log {log_path} has layout {layout.name} "
-                         f"({', '.join(layout.channels)}): {what}", path=model_path)
+        what = (
+            f"channel {missing[0]} is not in the log"
+            if missing
+            else f"the log has channel {extra[0]} the model does not know"
+            if extra
+            else "the channels are in another order"
+        )
+        raise ModelError(
+            f"model {model_path} was fitted for layout {ml.name} "
+            f"({', '.join(ml.channels)}); log {log_path} has layout {layout.name} "
+            f"({', '.join(layout.channels)}): {what}",
+            path=model_path,
+        )
     for a, b in zip(ml.sensors, layout.sensors, strict=True):
         if abs(a.x_mm - b.x_mm) > 1e-6 or abs(a.y_mm - b.y_mm) > 1e-6:
-            raise ModelError(f"sensor {a.id} sits at ({b.x_mm}, {b.y_mm}) mm in log {log_path} "
-                             f"but at ({a.x_mm}, {a.y_mm}) mm in the model's layout",
-                             path=model_path)
+            raise ModelError(
+                f"sensor {a.id} sits at ({b.x_mm}, {b.y_mm}) mm in log {log_path} "
+                f"but at ({a.x_mm}, {a.y_mm}) mm in the model's layout",
+                path=model_path,
+            )
     if abs(ml.pitch_mm - layout.pitch_mm) > 1e-9:
-        raise ModelError(f"pitch {layout.pitch_mm} mm in the log, {ml.pitch_mm} mm in the model",
-                         path=model_path)
+        raise ModelError(
+            f"pitch {layout.pitch_mm} mm in the log, {ml.pitch_mm} mm in the model", path=model_path
+        )
 
 
 def _prepare(model, solver_name, settings, noise_v, gap_mm):
@@ -113,8 +138,9 @@ def _prepare(model, solver_name, settings, noise_v, gap_mm):
     if model.residual_map is not None:
         # outside its maps a calibrated model is the plain Fourier model: weigh it so there
         before = model.residual_map.info.get("residual_rms_before_v", {})
-        out_noise = np.array([max(float(before.get(c, n)), n)
-                              for c, n in zip(model.channels, model.noise_v, strict=True)])
+        out_noise = np.array(
+            [max(float(before.get(c, n)), n) for c, n in zip(model.channels, model.noise_v, strict=True)]
+        )
         st = np.concatenate([st, 1.0 / out_noise**2])
     return model, solver, settings, st, inv_var
 
@@ -147,8 +173,7 @@ def _columns(t, out, pitch, zero_x, zero_y, amp):
     return cols
 
 
-def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total,
-         caltable=None):
+def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total, caltable=None):
     fingerprint = model_fingerprint(model)  # of the model as given, before noise or gap
     model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
     arrays = model.arrays()
@@ -164,8 +189,7 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         readings = np.ascontiguousarray(screen.apply(t, lg.readings_v), dtype=np.float64)
         out = np.empty((len(t), C.N_OUT))
         carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
-        cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm,
-                        settings.estimate_amplitude)
+        cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm, settings.estimate_amplitude)
         if caltable is not None:
             cols = caltable.apply_columns(cols)
         n += len(t)
@@ -177,10 +201,14 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
     info = {
         "solver": solver_name,
         "settings": settings.to_dict(),
-        "model": {"basis": model.basis, "harmonics": list(model.harmonics),
-                  "gap_mm": model.gap_mm, "source": model.fit_info.get("source"),
-                  "fingerprint": fingerprint,
-                  "residual_map": model.residual_map is not None},
+        "model": {
+            "basis": model.basis,
+            "harmonics": list(model.harmonics),
+            "gap_mm": model.gap_mm,
+            "source": model.fit_info.get("source"),
+            "fingerprint": fingerprint,
+            "residual_map": model.residual_map is not None,
+        },
         "noise_v": dict(zip(lay.channels, map(float, model.noise_v), strict=True)),
         "layout": lay.to_dict(),
     }
@@ -208,13 +236,27 @@ def model_fingerprint(model):
     return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _log_gap(log, model, gap_mm):
+    """The gap to evaluate the model at: as given, else a log's constant z_mm column."""
+    if gap_mm is not None or "z_mm" not in log.reference or not len(log):
+        return gap_mm
+    z = log.reference["z_mm"]
+    if (
+        np.all(z == z[0])
+        and np.isfinite(z[0])
+        and abs(z[0] - model.gap_mm) > 1e-9
+        and model.residual_map is None
+    ):
+        return float(z[0])
+    return None
+
+
 def _log_batches(log, batch_rows):
     for i in range(0, len(log), batch_rows):
         yield log.slice(slice(i, i + batch_rows))
 
 
-def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None,
-                 batch_rows=1_000_000):
+def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=1_000_000):
     """Estimate the trajectory of an in-memory :class:`Log`; return a :class:`Trajectory`.
 
     Parameters
@@ -228,16 +270,30 @@ def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_m
     """
     model = load_model(model)
     check_model_fits_log(model, log.layout)
+    gap_mm = _log_gap(log, model, gap_mm)
     parts = []
-    info, stats = _run(_log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm,
-                       parts.append, None, len(log))
+    info, stats = _run(
+        _log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm, parts.append, None, len(log)
+    )
     cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
     return Trajectory(cols, {"format": TRAJ_FORMAT, **info, "stats": stats})
 
 
-def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise_v=None,
-             gap_mm=None, caltable=None, caltable_outside=None, force=False, progress=None,
-             batch_rows=1_000_000):
+def estimate(
+    log_path,
+    model_path,
+    output,
+    solver="nls",
+    settings=None,
+    *,
+    noise_v=None,
+    gap_mm=None,
+    caltable=None,
+    caltable_outside=None,
+    force=False,
+    progress=None,
+    batch_rows=1_000_000,
+):
     """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
 
     ``caltable`` (path) applies a calibration table to the estimate (see
@@ -258,6 +314,7 @@ def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise
     if first is None:
         raise InputError("the log has no samples", path=log_path)
     check_model_fits_log(model, first.layout, log_path, model_path)
+    gap_mm = _log_gap(first, model, gap_mm)
     total = pq.ParquetFile(str(log_path)).metadata.num_rows
     cal = None
     if caltable is not None:
@@ -270,12 +327,19 @@ def estimate(log_path, model_path, output, solver="nls", settings=None, *, noise
         yield first
         yield from batches
 
-    writer = TableWriter(output, {"format": TRAJ_FORMAT, "log": str(log_path),
-                                  "model_path": str(model_path)})
+    writer = TableWriter(output, {"format": TRAJ_FORMAT, "log": str(log_path), "model_path": str(model_path)})
     with writer:
-        info, stats = _run(all_batches(), model, solver, settings, noise_v, gap_mm,
-                           writer.write, progress, total, cal)
-        writer.footer = {**info, "stats": stats,
-                         "caltable": None if cal is None else cal.describe(caltable)}
-    return EstimateResult(str(output), solver, stats["samples"], stats["valid"],
-                          stats["elapsed_s"], stats["events"], stats["rejected"], stats["warnings"])
+        info, stats = _run(
+            all_batches(), model, solver, settings, noise_v, gap_mm, writer.write, progress, total, cal
+        )
+        writer.footer = {**info, "stats": stats, "caltable": None if cal is None else cal.describe(caltable)}
+    return EstimateResult(
+        str(output),
+        solver,
+        stats["samples"],
+        stats["valid"],
+        stats["elapsed_s"],
+        stats["events"],
+        stats["rejected"],
+        stats["warnings"],
+    )

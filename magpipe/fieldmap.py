@@ -40,8 +40,15 @@ from .field.basis import sensor_world_xy
 from .field.model import FieldModel, ResidualMap, _world_components, load_model
 from .io.log import Log, iter_log
 
-__all__ = ["FieldCalResult", "fit_field_map", "calibrate_field", "residual_field_v",
-           "bspline3_weights", "DEFAULT_STEP_MM", "SMOOTH_CANDIDATES"]
+__all__ = [
+    "FieldCalResult",
+    "fit_field_map",
+    "calibrate_field",
+    "residual_field_v",
+    "bspline3_weights",
+    "DEFAULT_STEP_MM",
+    "SMOOTH_CANDIDATES",
+]
 
 DEFAULT_STEP_MM = 2.0
 SMOOTH_CANDIDATES = (1e-3, 1e-2, 1e-1, 1.0)
@@ -69,17 +76,25 @@ class FieldCalResult:
 
     def summary(self):
         inf = self.info
-        lines = [f"field map: cubic B-spline, step {inf['step_mm']:g} mm, grid "
-                 f"{inf['grid_shape'][0]} x {inf['grid_shape'][1]} per sensor, "
-                 f"{inf['n_samples']} samples" + (f" -> {self.output}" if self.output else "")]
+        lines = [
+            f"field map: cubic B-spline, step {inf['step_mm']:g} mm, grid "
+            f"{inf['grid_shape'][0]} x {inf['grid_shape'][1]} per sensor, "
+            f"{inf['n_samples']} samples" + (f" -> {self.output}" if self.output else "")
+        ]
         for sid, m in inf["mapped_mm"].items():
-            lines.append(f"  sensor {sid}: mapped x {m['x'][0]:.1f}..{m['x'][1]:.1f} mm, "
-                         f"y {m['y'][0]:.1f}..{m['y'][1]:.1f} mm, smooth "
-                         f"{inf['smooth'][sid]:g}, {inf['outside_samples'][sid]} samples "
-                         "outside the map")
-        lines.append("residual rms per channel (before -> after): " + ", ".join(
-            f"{ch} {1e3 * b:.3f} -> {1e3 * inf['residual_rms_after_v'][ch]:.3f} mV"
-            for ch, b in inf["residual_rms_before_v"].items()))
+            lines.append(
+                f"  sensor {sid}: mapped x {m['x'][0]:.1f}..{m['x'][1]:.1f} mm, "
+                f"y {m['y'][0]:.1f}..{m['y'][1]:.1f} mm, smooth "
+                f"{inf['smooth'][sid]:g}, {inf['outside_samples'][sid]} samples "
+                "outside the map"
+            )
+        lines.append(
+            "residual rms per channel (before -> after): "
+            + ", ".join(
+                f"{ch} {1e3 * b:.3f} -> {1e3 * inf['residual_rms_after_v'][ch]:.3f} mV"
+                for ch, b in inf["residual_rms_before_v"].items()
+            )
+        )
         return "\n".join(lines)
 
 
@@ -87,8 +102,10 @@ def bspline3_weights(u):
     """Uniform cubic B-spline weights (N, 4) at fractional offsets u (N,) in [0, 1)."""
     u = np.asarray(u, float)
     u2, u3 = u * u, u * u * u
-    return np.stack([(1 - 3 * u + 3 * u2 - u3) / 6, (4 - 6 * u2 + 3 * u3) / 6,
-                     (1 + 3 * u + 3 * u2 - 3 * u3) / 6, u3 / 6], axis=-1)
+    return np.stack(
+        [(1 - 3 * u + 3 * u2 - u3) / 6, (4 - 6 * u2 + 3 * u3) / 6, (1 + 3 * u + 3 * u2 - 3 * u3) / 6, u3 / 6],
+        axis=-1,
+    )
 
 
 def _cells(px_mm, py_mm, origin_mm, step_mm, shape):
@@ -110,8 +127,9 @@ def residual_field_v(rmap, sensor_index, px_mm, py_mm):
     The numpy twin of the map part of :func:`magpipe.field.kernels.predict`.
     """
     coef = np.asarray(rmap.coef[sensor_index], float)  # (3, Gx, Gy)
-    iu, iv, u, v, inside = _cells(px_mm, py_mm, np.asarray(rmap.origin_mm)[sensor_index],
-                                  float(rmap.step_mm), coef.shape[1:])
+    iu, iv, u, v, inside = _cells(
+        px_mm, py_mm, np.asarray(rmap.origin_mm)[sensor_index], float(rmap.step_mm), coef.shape[1:]
+    )
     wu, wv = bspline3_weights(u), bspline3_weights(v)
     out = np.zeros((len(iu), 3))
     for a in range(4):
@@ -132,8 +150,11 @@ def _batches(source, batch_rows=_BATCH):
 
 def _poses(lg, path):
     if not lg.has_reference:
-        raise InputError("field calibration needs reference columns x_mm and y_mm (from an "
-                         "interferometer, an encoder or the simulator's truth)", path=path)
+        raise InputError(
+            "field calibration needs reference columns x_mm and y_mm (from an "
+            "interferometer, an encoder or the simulator's truth)",
+            path=path,
+        )
     poses = lg.ref_pose()
     return poses, np.all(np.isfinite(poses), axis=1)
 
@@ -143,8 +164,9 @@ def _penalty(gx, gy, n_comp):
     import scipy.sparse as sp
 
     def d(n, order):
-        return sp.diags([[1.0, -1.0], [1.0, -2.0, 1.0]][order - 1], list(range(order + 1)),
-                        shape=(max(n - order, 0), n))
+        return sp.diags(
+            [[1.0, -1.0], [1.0, -2.0, 1.0]][order - 1], list(range(order + 1)), shape=(max(n - order, 0), n)
+        )
 
     ix, iy = sp.identity(gx), sp.identity(gy)
     d2x, d2y = sp.kron(d(gx, 2), iy), sp.kron(ix, d(gy, 2))
@@ -180,8 +202,7 @@ def _design(px, py, th, origin, step, shape, comps, axis):
     data = np.concatenate(data, axis=1)
     cols = np.concatenate(cols, axis=1)
     rows = np.repeat(np.arange(n), data.shape[1])
-    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())),
-                         shape=(n, shape[0] * shape[1] * n_comp))
+    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(n, shape[0] * shape[1] * n_comp))
 
 
 def _covered(counts, min_count):
@@ -191,13 +212,12 @@ def _covered(counts, min_count):
 
     m = np.pad(counts >= min_count, _CLOSE + 1)
     m = binary_closing(m, structure=np.ones((3, 3), bool), iterations=_CLOSE)
-    return m[_CLOSE + 1: -_CLOSE - 1, _CLOSE + 1: -_CLOSE - 1]
+    return m[_CLOSE + 1 : -_CLOSE - 1, _CLOSE + 1 : -_CLOSE - 1]
 
 
 def _largest_common_rectangle(masks):
     """Largest (W, H) (by area) such that every mask (nx, ny) holds an all-True W x H block."""
-    sats = [np.pad(np.cumsum(np.cumsum(m.astype(np.int64), 0), 1), ((1, 0), (1, 0)))
-            for m in masks]
+    sats = [np.pad(np.cumsum(np.cumsum(m.astype(np.int64), 0), 1), ((1, 0), (1, 0))) for m in masks]
 
     def fits(w, h):
         for sat, m in zip(sats, masks, strict=True):
@@ -294,8 +314,16 @@ def _solve(sensor_nes, weights, penalty, smooth, folds, n_coef, x0=None):
     return x
 
 
-def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
-                  min_count=DEFAULT_MIN_COUNT, path=None, model_path=None):
+def fit_field_map(
+    source,
+    model,
+    *,
+    step_mm=DEFAULT_STEP_MM,
+    smooth="auto",
+    min_count=DEFAULT_MIN_COUNT,
+    path=None,
+    model_path=None,
+):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
     Parameters
@@ -359,8 +387,11 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
     masks = [_covered(c, int(min_count)) for c in counts]
     w, h = _largest_common_rectangle(masks)
     if w < 1 or h < 1:
-        raise ModelError(f"no {step:g} mm cell holds {min_count} samples of every sensor: the "
-                         "run is too sparse for a field map at this step", path=path)
+        raise ModelError(
+            f"no {step:g} mm cell holds {min_count} samples of every sensor: the "
+            "run is too sparse for a field map at this step",
+            path=path,
+        )
     shape = (w + 3, h + 3)
     origin = np.zeros((n_s, 2))
     for si in range(n_s):
@@ -397,8 +428,9 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
                     sel = inside & np.isfinite(r) & (held == bool(fold))
                     if not sel.any():
                         continue
-                    a = _design(pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape,
-                                comps[si], axis)
+                    a = _design(
+                        pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape, comps[si], axis
+                    )
                     nes[si][ai].add(a, r[sel], fold)
                     before_ss[col + ai] += float(r[sel] @ r[sel])
                     before_n[col + ai] += int(sel.sum())
@@ -417,7 +449,7 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
         if any(ne.count[0] + ne.count[1] == 0 for ne in nes[si]):
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
         pen = _penalty(shape[0], shape[1], n_comp)
-        wts = weights[col: col + n_ax]
+        wts = weights[col : col + n_ax]
         if smooth == "auto":
             n_ho = sum(ne.count[1] for ne in nes[si])
             trial = {}
@@ -451,8 +483,7 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
         for ai in range(n_ax):
             ne = nes[si][ai]
             after_ss[col + ai] = ne.ss(c)
-            holdout_rms[lay.channels[col + ai]] = float(
-                np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
+            holdout_rms[lay.channels[col + ai]] = float(np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
         grid = c.reshape(shape[0], shape[1], n_comp)
         for ci, j in enumerate(comps[si]):
             coef[si, j] = grid[:, :, ci]
@@ -475,12 +506,17 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
         "residual_rms_before_v": dict(zip(ch, map(float, rms_before), strict=True)),
         "residual_rms_after_v": dict(zip(ch, map(float, rms_after), strict=True)),
         "holdout_rms_v": holdout_rms,
-        "swept_mm": {s.id: {"x": [float(lo[si, 0]), float(hi[si, 0])],
-                            "y": [float(lo[si, 1]), float(hi[si, 1])]}
-                     for si, s in enumerate(sensors)},
-        "mapped_mm": {s.id: {"x": [float(origin[si, 0]), float(origin[si, 0] + w * step)],
-                             "y": [float(origin[si, 1]), float(origin[si, 1] + h * step)]}
-                      for si, s in enumerate(sensors)},
+        "swept_mm": {
+            s.id: {"x": [float(lo[si, 0]), float(hi[si, 0])], "y": [float(lo[si, 1]), float(hi[si, 1])]}
+            for si, s in enumerate(sensors)
+        },
+        "mapped_mm": {
+            s.id: {
+                "x": [float(origin[si, 0]), float(origin[si, 0] + w * step)],
+                "y": [float(origin[si, 1]), float(origin[si, 1] + h * step)],
+            }
+            for si, s in enumerate(sensors)
+        },
         "samples_in_map": {s.id: int(used[si]) for si, s in enumerate(sensors)},
         "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
     }
@@ -494,14 +530,22 @@ def fit_field_map(source, model, *, step_mm=DEFAULT_STEP_MM, smooth="auto",
     return FieldCalResult(new, info)
 
 
-def calibrate_field(log_path, model_path, output=None, *, step_mm=DEFAULT_STEP_MM,
-                    smooth="auto", min_count=DEFAULT_MIN_COUNT):
+def calibrate_field(
+    log_path, model_path, output=None, *, step_mm=DEFAULT_STEP_MM, smooth="auto", min_count=DEFAULT_MIN_COUNT
+):
     """Fit residual maps on a calibration log and (optionally) write the new model JSON."""
     from .atomic import check_not_input
 
     check_not_input(output, [log_path, model_path])
-    res = fit_field_map(log_path, load_model(model_path), step_mm=step_mm, smooth=smooth,
-                        min_count=min_count, path=str(log_path), model_path=str(model_path))
+    res = fit_field_map(
+        log_path,
+        load_model(model_path),
+        step_mm=step_mm,
+        smooth=smooth,
+        min_count=min_count,
+        path=str(log_path),
+        model_path=str(model_path),
+    )
     if output is not None:
         res.model.save(output)
         res.output = str(output)

@@ -23,8 +23,17 @@ __all__ = ["FitResult", "fit", "fit_log", "HARMONIC_CANDIDATES"]
 COND_LIMIT = 1e8
 # odd harmonics are what an ideal Halbach matrix has; even ones appear when the weak/strong
 # remanence ratio is not 1/sqrt(2) or the magnets are imperfect (seen on the physical model)
-HARMONIC_CANDIDATES = ((1,), (1, 3), (1, 5), (1, 3, 5), (1, 3, 5, 7), (1, 3, 5, 7, 9),
-                       (1, 2, 3, 5), (1, 2, 3, 4, 5, 7, 9), (1, 2, 3, 4, 5, 6, 7, 8, 9))
+HARMONIC_CANDIDATES = (
+    (1,),
+    (1, 3),
+    (1, 5),
+    (1, 3, 5),
+    (1, 3, 5, 7),
+    (1, 3, 5, 7, 9),
+    (1, 2, 3, 5),
+    (1, 2, 3, 4, 5, 7, 9),
+    (1, 2, 3, 4, 5, 6, 7, 8, 9),
+)
 _AUTO_SAMPLES = 300_000
 _HOLDOUT_BLOCKS = 5
 
@@ -53,16 +62,22 @@ class FitResult:
 
     def summary(self):
         m = self.model
-        lines = [f"fitted {m.basis} basis, harmonics {','.join(map(str, m.harmonics))}: "
-                 f"{len(m.terms) + 1} terms a channel, {self.n_samples} samples, "
-                 f"condition number {self.condition_number:.3g}"]
+        lines = [
+            f"fitted {m.basis} basis, harmonics {','.join(map(str, m.harmonics))}: "
+            f"{len(m.terms) + 1} terms a channel, {self.n_samples} samples, "
+            f"condition number {self.condition_number:.3g}"
+        ]
         for c in self.candidates:
             mark = "*" if (c["basis"], tuple(c["harmonics"])) == (m.basis, m.harmonics) else " "
-            lines.append(f" {mark} candidate {c['basis']:9s} h={','.join(map(str, c['harmonics'])):10s}"
-                         f" held-out rms {1e3 * c['holdout_rms_v']:.3f} mV"
-                         f"  train rms {1e3 * c['train_rms_v']:.3f} mV")
-        lines.append("residual rms per channel: " + ", ".join(
-            f"{ch} {1e3 * v:.3f} mV" for ch, v in self.residual_rms_v.items()))
+            lines.append(
+                f" {mark} candidate {c['basis']:9s} h={','.join(map(str, c['harmonics'])):10s}"
+                f" held-out rms {1e3 * c['holdout_rms_v']:.3f} mV"
+                f"  train rms {1e3 * c['train_rms_v']:.3f} mV"
+            )
+        lines.append(
+            "residual rms per channel: "
+            + ", ".join(f"{ch} {1e3 * v:.3f} mV" for ch, v in self.residual_rms_v.items())
+        )
         return "\n".join(lines)
 
 
@@ -90,7 +105,7 @@ def _sensor_design(poses, z_mm, sensor, terms, k, gap_mm, readings):
                 w = -s if j == 0 else c
             else:
                 w = 1.0
-            a[:, n_ax + ci * n_t: n_ax + (ci + 1) * n_t] = phi * np.reshape(w, (-1, 1))
+            a[:, n_ax + ci * n_t : n_ax + (ci + 1) * n_t] = phi * np.reshape(w, (-1, 1))
         ok = np.isfinite(readings[:, ai])
         blocks_a.append(a[ok])
         blocks_b.append(readings[ok, ai])
@@ -142,16 +157,18 @@ def _ref_batches(source, batch_rows):
 
 def _check_reference(lg, path):
     if not lg.has_reference:
-        raise ModelError("fit needs reference columns x_mm and y_mm (from an interferometer, "
-                         "an encoder or the simulator's truth)", path=path)
+        raise ModelError(
+            "fit needs reference columns x_mm and y_mm (from an interferometer, "
+            "an encoder or the simulator's truth)",
+            path=path,
+        )
 
 
 def _fit_once(source, layout, basis, harmonics, gap_mm, path, select=None):
     """Fit one basis/harmonic set; ``select(lg) -> bool mask`` picks training rows."""
     terms = make_terms(basis, harmonics)
     k = 2 * np.pi / layout.pitch_mm
-    qrs = [_QR(len(s.axes) + len(terms) * len(_world_components(s.axes)))
-           for s in layout.sensors]
+    qrs = [_QR(len(s.axes) + len(terms) * len(_world_components(s.axes))) for s in layout.sensors]
     # design blocks of ~30 MB whatever the basis size
     p_max = max(q.r.shape[1] for q in qrs)
     batch_rows = int(np.clip(4e6 / p_max, 2000, 200_000))
@@ -169,11 +186,15 @@ def _fit_once(source, layout, basis, harmonics, gap_mm, path, select=None):
         lg, poses = lg.slice(ok), poses[ok]
         z = lg.reference.get("z_mm")
         n_total += len(lg)
-        spans = [min(spans[0], poses[:, 0].min()), max(spans[1], poses[:, 0].max()),
-                 min(spans[2], poses[:, 1].min()), max(spans[3], poses[:, 1].max())]
+        spans = [
+            min(spans[0], poses[:, 0].min()),
+            max(spans[1], poses[:, 0].max()),
+            min(spans[2], poses[:, 1].min()),
+            max(spans[3], poses[:, 1].max()),
+        ]
         col = 0
         for si, s in enumerate(layout.sensors):
-            rd = lg.readings_v[:, col: col + len(s.axes)]
+            rd = lg.readings_v[:, col : col + len(s.axes)]
             a, b = _sensor_design(poses, z, s, terms, k, gap_mm, rd)
             qrs[si].add(a, b)
             col += len(s.axes)
@@ -194,23 +215,33 @@ def _assemble(layout, basis, harmonics, terms, qrs, gap_mm, path, spans):
             span_x, span_y = spans[1] - spans[0], spans[3] - spans[2]
             why = ""
             if min(span_x, span_y) < layout.pitch_mm:
-                why = (f": the reference covers {span_x:.1f} x {span_y:.1f} mm, less than one "
-                       f"pitch ({layout.pitch_mm} mm) in each direction")
+                why = (
+                    f": the reference covers {span_x:.1f} x {span_y:.1f} mm, less than one "
+                    f"pitch ({layout.pitch_mm} mm) in each direction"
+                )
             raise ModelError(
                 f"the reference cannot determine the coefficients of sensor {s.id} "
                 f"(condition number {cond:.3g}){why}; record a run that covers at least one "
-                "pitch in x and y (a raster or zigzag)", path=path)
+                "pitch in x and y (a raster or zigzag)",
+                path=path,
+            )
         cond_all = max(cond_all, cond)
         n_ax = len(s.axes)
-        offset[col: col + n_ax] = x[:n_ax]
-        offset_std_unit[col: col + n_ax] = unit_var[:n_ax]
+        offset[col : col + n_ax] = x[:n_ax]
+        offset_std_unit[col : col + n_ax] = unit_var[:n_ax]
         for ci, j in enumerate(_world_components(s.axes)):
-            coef[si, j] = x[n_ax + ci * n_t: n_ax + (ci + 1) * n_t]
-            coef_std_unit[si, j] = unit_var[n_ax + ci * n_t: n_ax + (ci + 1) * n_t]
+            coef[si, j] = x[n_ax + ci * n_t : n_ax + (ci + 1) * n_t]
+            coef_std_unit[si, j] = unit_var[n_ax + ci * n_t : n_ax + (ci + 1) * n_t]
         col += n_ax
-    model = FieldModel(layout=layout, basis=basis, harmonics=tuple(harmonics), coef=coef,
-                       offset_v=offset, noise_v=np.full(len(layout.channels), 1e-3),
-                       gap_mm=gap_mm)
+    model = FieldModel(
+        layout=layout,
+        basis=basis,
+        harmonics=tuple(harmonics),
+        coef=coef,
+        offset_v=offset,
+        noise_v=np.full(len(layout.channels), 1e-3),
+        gap_mm=gap_mm,
+    )
     return model, coef_std_unit, offset_std_unit, cond_all
 
 
@@ -255,16 +286,17 @@ def _check_channels(source, layout, path):
     hi = np.full(len(layout.channels), -np.inf)
     for lg in _ref_batches(source, 500_000):
         if len(lg):
-            lo = np.fmin(lo, np.nanmin(np.where(np.isfinite(lg.readings_v), lg.readings_v,
-                                                np.inf), axis=0))
-            hi = np.fmax(hi, np.nanmax(np.where(np.isfinite(lg.readings_v), lg.readings_v,
-                                                -np.inf), axis=0))
+            lo = np.fmin(lo, np.nanmin(np.where(np.isfinite(lg.readings_v), lg.readings_v, np.inf), axis=0))
+            hi = np.fmax(hi, np.nanmax(np.where(np.isfinite(lg.readings_v), lg.readings_v, -np.inf), axis=0))
     for ch, a, b in zip(layout.channels, lo, hi, strict=True):
         if not np.isfinite(a):
             raise ModelError(f"channel {ch} has no readings", path=path, column=ch)
         if b - a < 1e-9:
-            raise ModelError(f"channel {ch} is constant ({a:.6g} V): a dead or stuck sensor "
-                             "cannot be fitted", path=path, column=ch)
+            raise ModelError(
+                f"channel {ch} is constant ({a:.6g} V): a dead or stuck sensor cannot be fitted",
+                path=path,
+                column=ch,
+            )
 
 
 def _subsample(source, n_max):
@@ -276,13 +308,15 @@ def _subsample(source, n_max):
 
     n = pq.ParquetFile(str(source)).metadata.num_rows
     step = max(1, n // n_max)
-    parts = [lg.slice(slice((-i0) % step, None, step))
-             for i0, lg in _offsets(iter_log(source, 500_000))]
+    parts = [lg.slice(slice((-i0) % step, None, step)) for i0, lg in _offsets(iter_log(source, 500_000))]
     first = parts[0]
-    return Log(np.concatenate([p.t_s for p in parts]),
-               np.concatenate([p.readings_v for p in parts]), first.layout,
-               {r: np.concatenate([p.reference[r] for p in parts]) for r in first.reference},
-               first.meta)
+    return Log(
+        np.concatenate([p.t_s for p in parts]),
+        np.concatenate([p.readings_v for p in parts]),
+        first.layout,
+        {r: np.concatenate([p.reference[r] for p in parts]) for r in first.reference},
+        first.meta,
+    )
 
 
 def _num_rows(path):
@@ -299,13 +333,22 @@ def _offsets(batches):
 
 
 def _holdout_mask(t_s, t0, t1, held):
-    block = np.minimum(((t_s - t0) / max(t1 - t0, 1e-12) * _HOLDOUT_BLOCKS * 4).astype(int),
-                       _HOLDOUT_BLOCKS * 4 - 1)
+    block = np.minimum(
+        ((t_s - t0) / max(t1 - t0, 1e-12) * _HOLDOUT_BLOCKS * 4).astype(int), _HOLDOUT_BLOCKS * 4 - 1
+    )
     return (block % _HOLDOUT_BLOCKS == 2) == held
 
 
-def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=None,
-            max_samples=2_000_000):
+def fit_log(
+    source,
+    basis="separable",
+    harmonics=(1, 5),
+    *,
+    gap_mm=None,
+    path=None,
+    max_samples=2_000_000,
+    shared=False,
+):
     """Fit the field model to a log (a :class:`Log` or a log file path).
 
     Parameters
@@ -316,13 +359,22 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
     gap_mm : float, the air gap the coefficients hold at (default: the layout's)
     max_samples : a longer log is fitted on an evenly strided subsample of this many
         samples (the coefficients are fixed long before; the fit cost grows with N p^2)
+    shared : fit one field map of the array with per-channel gain and offset and per-sensor
+        misalignment instead (see :func:`magpipe.shared.fit_shared`)
 
     Returns
     -------
     FitResult
     """
-    path = path if path is not None else (getattr(source, "name", None) or str(source)
-                                          if not isinstance(source, Log) else "<log>")
+    if shared:
+        from .shared import fit_shared
+
+        return fit_shared(source, basis, harmonics, gap_mm=gap_mm, path=path, max_samples=max_samples)
+    path = (
+        path
+        if path is not None
+        else (getattr(source, "name", None) or str(source) if not isinstance(source, Log) else "<log>")
+    )
     first = next(iter(_ref_batches(source, 1000)), None)
     if first is None or not len(first):
         raise ModelError("the log has no samples", path=path)
@@ -339,23 +391,30 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
         train = lambda lg: _holdout_mask(lg.t_s, t0, t1, False)  # noqa: E731
         test = lambda lg: _holdout_mask(lg.t_s, t0, t1, True)  # noqa: E731
         for b in bases:
-            for hs in hsets:
+            # smallest first: once the reference cannot determine a basis, a larger one of
+            # the same kind cannot be determined either, so stop there
+            for hs in sorted(hsets, key=lambda h: len(make_terms(b, h))):
                 terms, qrs, n, spans = _fit_once(sub, layout, b, hs, gap, path, select=train)
                 try:
                     model, *_ = _assemble(layout, b, hs, terms, qrs, gap, path, spans)
                 except ModelError:
-                    continue
+                    break
                 ss_tr, n_tr = _residuals(sub, model, select=train)
                 ss_te, n_te = _residuals(sub, model, select=test)
-                candidates.append({"basis": b, "harmonics": list(hs), "terms": len(terms) + 1,
-                                   "train_rms_v": float(np.sqrt(ss_tr.sum() / n_tr.sum())),
-                                   "holdout_rms_v": float(np.sqrt(ss_te.sum() / n_te.sum()))})
+                candidates.append(
+                    {
+                        "basis": b,
+                        "harmonics": list(hs),
+                        "terms": len(terms) + 1,
+                        "train_rms_v": float(np.sqrt(ss_tr.sum() / n_tr.sum())),
+                        "holdout_rms_v": float(np.sqrt(ss_te.sum() / n_te.sum())),
+                    }
+                )
         if not candidates:
             raise ModelError("no candidate model could be fitted to the reference", path=path)
         best = min(c["holdout_rms_v"] for c in candidates)
         # parsimony: the smallest model within 2% of the best held-out residual
-        chosen = min((c for c in candidates if c["holdout_rms_v"] <= 1.02 * best),
-                     key=lambda c: c["terms"])
+        chosen = min((c for c in candidates if c["holdout_rms_v"] <= 1.02 * best), key=lambda c: c["terms"])
         basis, harmonics = chosen["basis"], tuple(chosen["harmonics"])
     n_rows = len(source) if isinstance(source, Log) else _num_rows(source)
     subsampled = n_rows > max_samples
@@ -365,21 +424,18 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
     model, cu, ou, cond = _assemble(layout, basis, harmonics, terms, qrs, gap, path, spans)
     ss, cnt = _residuals(source, model)
     rms = np.sqrt(ss / np.maximum(cnt, 1))
-    # unbiased noise estimate: residual dof of each sensor's problem
     noise = np.maximum(rms, 1e-9)
+    # standard errors: each sensor's residual variance over its residual degrees of freedom
+    sens_sigma2 = np.zeros(len(layout.sensors))
     sigma2 = np.zeros(len(model.channels))
     col = 0
     for si, s in enumerate(layout.sensors):
         n_ax = len(s.axes)
         p = n_ax + len(terms) * len(_world_components(s.axes))
-        rows = cnt[col: col + n_ax].sum()
-        sigma2[col: col + n_ax] = ss[col: col + n_ax].sum() / max(rows - p, 1)
+        sl = slice(col, col + n_ax)
+        sens_sigma2[si] = ss[sl].sum() / max(cnt[sl].sum() - p, 1)
+        sigma2[sl] = sens_sigma2[si]
         col += n_ax
-    sens_sigma2 = np.zeros((len(layout.sensors),))
-    col = 0
-    for si, s in enumerate(layout.sensors):
-        sens_sigma2[si] = sigma2[col]
-        col += len(s.axes)
     coef_std = np.sqrt(cu * sens_sigma2[:, None, None])
     offset_std = np.sqrt(ou * sigma2)
     residual_rms = dict(zip(layout.channels, map(float, rms), strict=True))
@@ -388,8 +444,10 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
         "condition_number": float(cond),
         "n_samples": int(n),
         "source": str(path),
-        "reference_span_mm": {"x": [float(spans[0]), float(spans[1])],
-                              "y": [float(spans[2]), float(spans[3])]},
+        "reference_span_mm": {
+            "x": [float(spans[0]), float(spans[1])],
+            "y": [float(spans[2]), float(spans[3])],
+        },
     }
     if candidates:
         fit_info["candidates"] = candidates
@@ -401,12 +459,12 @@ def fit_log(source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=No
     return FitResult(model, coef_std, offset_std, residual_rms, float(cond), int(n), candidates)
 
 
-def fit(log_path, output=None, basis="separable", harmonics=(1, 5), *, gap_mm=None):
+def fit(log_path, output=None, basis="separable", harmonics=(1, 5), *, gap_mm=None, shared=False):
     """Fit a log file and (optionally) write the model JSON; return the FitResult."""
     from .atomic import check_not_input
 
     check_not_input(output, [log_path])
-    result = fit_log(log_path, basis, harmonics, gap_mm=gap_mm, path=str(log_path))
+    result = fit_log(log_path, basis, harmonics, gap_mm=gap_mm, path=str(log_path), shared=shared)
     if output is not None:
         result.model.save(output)
     return result

@@ -49,8 +49,12 @@ __all__ = ["ingest", "IngestResult", "TIME_NAMES", "TIME_UNITS"]
 TIME_NAMES = ("t_s", "t", "time", "timestamp")
 TIME_UNITS = {"s": 1, "ms": 10**3, "us": 10**6, "µs": 10**6, "μs": 10**6, "ns": 10**9}
 _HEAD_BYTES = 1 << 16
-_COMPRESSED = {b"\x1f\x8b": ("gzip", "gunzip -c"), b"\x28\xb5\x2f\xfd": ("zstd", "zstd -dc"),
-               b"\xfd7zXZ\x00": ("xz", "xz -dc"), b"BZh": ("bzip2", "bzip2 -dc")}
+_COMPRESSED = {
+    b"\x1f\x8b": ("gzip", "gunzip -c"),
+    b"\x28\xb5\x2f\xfd": ("zstd", "zstd -dc"),
+    b"\xfd7zXZ\x00": ("xz", "xz -dc"),
+    b"BZh": ("bzip2", "bzip2 -dc"),
+}
 
 
 @dataclass(frozen=True)
@@ -98,21 +102,34 @@ class IngestResult:
             span += f" ({(self.rows - 1) / (self.t_last_s - self.t_first_s):.6g} Hz)"
         ref = ", ".join(self.reference) or "none"
         rows = f"{self.rows} row{'s' if self.rows != 1 else ''}"
-        lines = [f"ingested {rows} of {self.source or 'input'} ({self.source_format}) "
-                 f"into {self.output}: {span}",
-                 f"channels {', '.join(self.channels)}; reference {ref}"]
+        lines = [
+            f"ingested {rows} of {self.source or 'input'} ({self.source_format}) into {self.output}: {span}",
+            f"channels {', '.join(self.channels)}; reference {ref}",
+        ]
         missing = {c: n for c, n in self.nan_counts.items() if n}
         if missing:
-            lines.append("empty/NaN readings: " + ", ".join(
-                f"{c} {n}" + (" (all)" if n == self.rows else "") for c, n in missing.items()))
+            lines.append(
+                "empty/NaN readings: "
+                + ", ".join(f"{c} {n}" + (" (all)" if n == self.rows else "") for c, n in missing.items())
+            )
         else:
             lines.append("empty/NaN readings: none")
         lines.extend(self.notes)
         return "\n".join(lines)
 
 
-def ingest(raw, layout, output, *, mapping=None, time_col=None, time_unit="s", scale=1.0,
-           batch_rows=200_000, topic=None):
+def ingest(
+    raw,
+    layout,
+    output,
+    *,
+    mapping=None,
+    time_col=None,
+    time_unit="s",
+    scale=1.0,
+    batch_rows=200_000,
+    topic=None,
+):
     """Read a raw Hall log and write it as a canonical log; return an :class:`IngestResult`.
 
     Parameters
@@ -160,6 +177,7 @@ def ingest(raw, layout, output, *, mapping=None, time_col=None, time_unit="s", s
 
 # -- options ---------------------------------------------------------------------------------
 
+
 def _check_unit(time_unit):
     unit = str(time_unit).strip()
     if unit not in TIME_UNITS:
@@ -204,9 +222,11 @@ def _parse_mapping(mapping, layout):
     for key, value in items:
         key, value = str(key).strip(), str(value).strip()
         if key not in valid:
-            raise InputError(f"--map {key}={value}: {key} is neither a channel of layout "
-                             f"{layout.name} ({', '.join(layout.channels)}) nor a reference "
-                             f"column ({', '.join(REFERENCE)}) nor t_s")
+            raise InputError(
+                f"--map {key}={value}: {key} is neither a channel of layout "
+                f"{layout.name} ({', '.join(layout.channels)}) nor a reference "
+                f"column ({', '.join(REFERENCE)}) nor t_s"
+            )
         if not value:
             raise InputError(f"--map {key}=: give the source column after '='")
         if out.get(key, value) != value:
@@ -216,6 +236,7 @@ def _parse_mapping(mapping, layout):
 
 
 # -- opening the input -----------------------------------------------------------------------
+
 
 class _Prefixed(io.RawIOBase):
     """A stream that replays the bytes already read for sniffing, then the rest."""
@@ -262,8 +283,7 @@ def _stdin():
     except (AttributeError, ValueError, OSError):
         tty = False
     if tty:
-        raise InputError("standard input is a terminal; pipe a log in or give its path",
-                         path="<stdin>")
+        raise InputError("standard input is a terminal; pipe a log in or give its path", path="<stdin>")
     return stream
 
 
@@ -280,8 +300,7 @@ def _open_source(raw, topic):
             except FileNotFoundError:
                 raise FormatError("no such file", path=label) from None
             except IsADirectoryError:
-                raise FormatError("is a folder; expected a CSV, Parquet or MCAP file",
-                                  path=label) from None
+                raise FormatError("is a folder; expected a CSV, Parquet or MCAP file", path=label) from None
             except OSError as exc:
                 raise InputError(f"cannot read ({exc.strerror or exc})", path=label) from None
             seekable = stream.seekable()
@@ -289,17 +308,18 @@ def _open_source(raw, topic):
             path = str(raw) if seekable else None
         head = _read_head(stream, label)
         eof = len(head) < _HEAD_BYTES
-        rest = stream if path is None else None   # a pipe: replay the head, then the rest
+        rest = stream if path is None else None  # a pipe: replay the head, then the rest
         if head.startswith(b"PAR1"):
             if rest is not None:
-                spool = stack.enter_context(tempfile.TemporaryFile())   # Parquet needs seeks
+                spool = stack.enter_context(tempfile.TemporaryFile())  # Parquet needs seeks
                 try:
                     spool.write(head)
                     shutil.copyfileobj(rest, spool, 1 << 20)
                     spool.seek(0)
                 except OSError as exc:
-                    raise InputError(f"cannot buffer standard input in a temp file "
-                                     f"({exc.strerror or exc})", path=label) from None
+                    raise InputError(
+                        f"cannot buffer standard input in a temp file ({exc.strerror or exc})", path=label
+                    ) from None
             yield _ParquetSource(label, path or spool)
         elif head.startswith(MAGIC):
             if rest is None:
@@ -310,11 +330,12 @@ def _open_source(raw, topic):
         else:
             for magic, (name, cmd) in _COMPRESSED.items():
                 if head.startswith(magic):
-                    raise FormatError(f"{name}-compressed; decompress it first, e.g. "
-                                      f"{cmd} FILE | magpipe ingest - ...", path=label)
+                    raise FormatError(
+                        f"{name}-compressed; decompress it first, e.g. {cmd} FILE | magpipe ingest - ...",
+                        path=label,
+                    )
             if head.startswith(b"PK\x03\x04"):
-                raise FormatError("a zip archive (or a spreadsheet); export it as CSV first",
-                                  path=label)
+                raise FormatError("a zip archive (or a spreadsheet); export it as CSV first", path=label)
             source = path or io.BufferedReader(_Prefixed(head, rest), 1 << 20)
             yield CsvSource(label, source, head, eof)
 
@@ -333,8 +354,7 @@ class _ParquetSource:
             self._pf = pq.ParquetFile(source)
             schema = self._pf.schema_arrow
         except (pa.ArrowException, OSError, ValueError, TypeError, IndexError) as exc:
-            raise FormatError(f"not a readable Parquet file ({_first_line(exc)})",
-                              path=label) from None
+            raise FormatError(f"not a readable Parquet file ({_first_line(exc)})", path=label) from None
         self.names = list(schema.names)
         self._types = {f.name: f.type for f in schema}
 
@@ -355,9 +375,15 @@ class _ParquetSource:
         t = self._types[name]
         if pa.types.is_dictionary(t):
             t = t.value_type
-        if (pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t)
-                or pa.types.is_timestamp(t) or pa.types.is_duration(t)
-                or pa.types.is_string(t) or pa.types.is_large_string(t)):
+        if (
+            pa.types.is_integer(t)
+            or pa.types.is_floating(t)
+            or pa.types.is_decimal(t)
+            or pa.types.is_timestamp(t)
+            or pa.types.is_duration(t)
+            or pa.types.is_string(t)
+            or pa.types.is_large_string(t)
+        ):
             return
         raise FormatError(f"expected a numeric column; got {t}", path=self.label, column=name)
 
@@ -374,7 +400,7 @@ class _ParquetSource:
             arr = pc.cast(arr, pa.int64())
         elif not pa.types.is_integer(arr.type):
             arr = pc.cast(arr, pa.float64())
-        return arr.to_numpy(zero_copy_only=False)   # ints stay ints (time precision); nulls NaN
+        return arr.to_numpy(zero_copy_only=False)  # ints stay ints (time precision); nulls NaN
 
     def batches(self, wanted, batch_rows=65536, required=()):
         import pyarrow as pa
@@ -394,8 +420,7 @@ class _ParquetSource:
         except (pa.ArrowException, OSError, ValueError, TypeError, IndexError, KeyError) as exc:
             if isinstance(exc, InputError):
                 raise
-            raise FormatError(f"damaged Parquet data ({_first_line(exc)})",
-                              path=self.label) from None
+            raise FormatError(f"damaged Parquet data ({_first_line(exc)})", path=self.label) from None
 
 
 def _first_line(exc):
@@ -405,12 +430,13 @@ def _first_line(exc):
 
 # -- which source column feeds which output column -------------------------------------------
 
+
 @dataclass
 class _Plan:
-    time: str                       # source column of time (or LOG_TIME)
-    time_name: str                  # how messages call it
-    channels: list                  # source column per layout channel
-    reference: dict                 # reference name -> source column
+    time: str  # source column of time (or LOG_TIME)
+    time_name: str  # how messages call it
+    channels: list  # source column per layout channel
+    reference: dict  # reference name -> source column
 
     @property
     def wanted(self):
@@ -422,8 +448,10 @@ def _find(name, names):
     if name in names:
         return name
     low = name.lower()
-    for match in ([n for n in names if n.lower() == low],
-                  [n for n in names if n.lower().endswith("." + low)]):
+    for match in (
+        [n for n in names if n.lower() == low],
+        [n for n in names if n.lower().endswith("." + low)],
+    ):
         if len(match) == 1:
             return match[0]
     return None
@@ -440,30 +468,41 @@ def _plan(src, layout, explicit, time_col):
         if time is None and src.format == "mcap" and str(time_col) == "log_time":
             time = LOG_TIME
         if time is None:
-            raise InputError(f"no time {noun[:-1]} {time_col} (--time-col); {listing}",
-                             path=src.label, column=str(time_col))
+            raise InputError(
+                f"no time {noun[:-1]} {time_col} (--time-col); {listing}",
+                path=src.label,
+                column=str(time_col),
+            )
     else:
         time = next((c for c in (_find(n, names) for n in TIME_NAMES) if c), None)
         if time is None and src.format == "mcap":
             time = LOG_TIME
         if time is None:
-            raise InputError(f"no time {noun[:-1]}: expected one of {', '.join(TIME_NAMES)} "
-                             f"(or give --time-col); {listing}", path=src.label)
+            raise InputError(
+                f"no time {noun[:-1]}: expected one of {', '.join(TIME_NAMES)} "
+                f"(or give --time-col); {listing}",
+                path=src.label,
+            )
 
     channels = []
     for ch in layout.channels:
         if ch in explicit:
             col = _find(explicit[ch], names)
             if col is None:
-                raise InputError(f"no {noun[:-1]} {explicit[ch]} (from --map "
-                                 f"{ch}={explicit[ch]}); {listing}",
-                                 path=src.label, column=explicit[ch])
+                raise InputError(
+                    f"no {noun[:-1]} {explicit[ch]} (from --map {ch}={explicit[ch]}); {listing}",
+                    path=src.label,
+                    column=explicit[ch],
+                )
         else:
             col = _find(ch, names)
             if col is None:
-                raise InputError(f"missing channel {noun[:-1]} {ch} (layout {layout.name}); "
-                                 f"{listing}; map one with --map {ch}={noun[:-1].upper()}",
-                                 path=src.label, column=ch)
+                raise InputError(
+                    f"missing channel {noun[:-1]} {ch} (layout {layout.name}); "
+                    f"{listing}; map one with --map {ch}={noun[:-1].upper()}",
+                    path=src.label,
+                    column=ch,
+                )
         channels.append(col)
 
     reference = {}
@@ -471,9 +510,11 @@ def _plan(src, layout, explicit, time_col):
         if ref in explicit:
             col = _find(explicit[ref], names)
             if col is None:
-                raise InputError(f"no {noun[:-1]} {explicit[ref]} (from --map "
-                                 f"{ref}={explicit[ref]}); {listing}",
-                                 path=src.label, column=explicit[ref])
+                raise InputError(
+                    f"no {noun[:-1]} {explicit[ref]} (from --map {ref}={explicit[ref]}); {listing}",
+                    path=src.label,
+                    column=explicit[ref],
+                )
             reference[ref] = col
         else:
             col = _find(ref, names)
@@ -483,6 +524,7 @@ def _plan(src, layout, explicit, time_col):
 
 
 # -- the batch loop --------------------------------------------------------------------------
+
 
 def _rebatch(batches, n):
     """Regroup ``(rows, columns)`` batches into batches of exactly ``n`` rows (the last fewer)."""
@@ -497,8 +539,7 @@ def _rebatch(batches, n):
             rows, cols = _join(rows_parts, col_parts)
             yield rows[:n], {k: v[:n] for k, v in cols.items()}
             have -= n
-            rows_parts, col_parts = ([rows[n:]], [{k: v[n:] for k, v in cols.items()}]) \
-                if have else ([], [])
+            rows_parts, col_parts = ([rows[n:]], [{k: v[n:] for k, v in cols.items()}]) if have else ([], [])
     if have:
         yield _join(rows_parts, col_parts)
 
@@ -506,8 +547,7 @@ def _rebatch(batches, n):
 def _join(rows_parts, col_parts):
     if len(rows_parts) == 1:
         return rows_parts[0], col_parts[0]
-    return (np.concatenate(rows_parts),
-            {k: np.concatenate([c[k] for c in col_parts]) for k in col_parts[0]})
+    return (np.concatenate(rows_parts), {k: np.concatenate([c[k] for c in col_parts]) for k in col_parts[0]})
 
 
 def _seconds(t, div):
@@ -530,10 +570,12 @@ def _check_time(t, traw, rows, last_t, last_raw, name, src):
     if bad.any():
         i = int(np.argmax(bad))
         v = traw[i]
-        msg = (f"{name} is empty; every sample needs a time" if np.isnan(v)
-               else f"{name} must be finite; got {_num(v)}")
-        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]),
-                         column=name)
+        msg = (
+            f"{name} is empty; every sample needs a time"
+            if np.isnan(v)
+            else f"{name} must be finite; got {_num(v)}"
+        )
+        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]), column=name)
     bad = np.empty(len(t), dtype=bool)
     bad[0] = t[0] <= last_t
     np.less_equal(t[1:], t[:-1], out=bad[1:])
@@ -543,8 +585,7 @@ def _check_time(t, traw, rows, last_t, last_raw, name, src):
         msg = f"{name} must increase; got {_num(cur)} after {_num(prev)}"
         if cur > prev:
             msg += " (equal once converted to float64 seconds)"
-        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]),
-                         column=name)
+        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]), column=name)
 
 
 def _check_finite(values, raw, rows, column, src, scale):
@@ -552,20 +593,30 @@ def _check_finite(values, raw, rows, column, src, scale):
     if bad.any():
         i = int(np.argmax(bad))
         got = _num(raw[i])
-        msg = (f"expected a finite number or an empty cell; got {got}" if np.isinf(raw[i])
-               else f"{got} times --scale {scale!r} overflows float64")
-        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]),
-                         column=column)
+        msg = (
+            f"expected a finite number or an empty cell; got {got}"
+            if np.isinf(raw[i])
+            else f"{got} times --scale {scale!r} overflows float64"
+        )
+        raise InputError(msg + src.where(int(rows[i])), path=src.label, row=int(rows[i]), column=column)
 
 
 def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
     unit = src.native_unit(plan.time) or unit
     div = TIME_UNITS[unit]
-    columns = {"t_s": plan.time_name, **dict(zip(layout.channels, plan.channels, strict=True)),
-               **plan.reference}
-    source_meta = {"file": src.label, "format": src.format, "layout": layout.name,
-                   "time": {"column": plan.time_name, "unit": unit},
-                   "columns": columns, "scale": scale}
+    columns = {
+        "t_s": plan.time_name,
+        **dict(zip(layout.channels, plan.channels, strict=True)),
+        **plan.reference,
+    }
+    source_meta = {
+        "file": src.label,
+        "format": src.format,
+        "layout": layout.name,
+        "time": {"column": plan.time_name, "unit": unit},
+        "columns": columns,
+        "scale": scale,
+    }
     if topic is not None:
         source_meta["topic"] = topic
     nan_counts = np.zeros(len(layout.channels), dtype=np.int64)
@@ -573,8 +624,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
     batches = src.batches(plan.wanted, batch_rows, required=(plan.time,))
     try:
         # Parquet encoding releases the GIL: write batch k while batch k+1 is parsed.
-        with LogWriter(output, layout, meta={"source": source_meta}) as writer, \
-                ThreadPoolExecutor(1) as pool:
+        with LogWriter(output, layout, meta={"source": source_meta}) as writer, ThreadPoolExecutor(1) as pool:
             pending = None
             for rows, cols in _rebatch(batches, batch_rows):
                 traw = cols[plan.time]
@@ -600,17 +650,26 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
             if pending is not None:
                 pending.result()
             if not rows_done:
-                raise InputError("no data rows" + (" after the header" if src.format == "csv"
-                                                   else ""), path=src.label)
-    except OSError as exc:   # the reader turns its own OSErrors into FormatError: this is output
-        raise InputError(f"cannot write the output ({exc.strerror or _first_line(exc)})",
-                         path=output) from None
+                raise InputError(
+                    "no data rows" + (" after the header" if src.format == "csv" else ""), path=src.label
+                )
+    except OSError as exc:  # the reader turns its own OSErrors into FormatError: this is output
+        raise InputError(
+            f"cannot write the output ({exc.strerror or _first_line(exc)})", path=output
+        ) from None
     finally:
         batches.close()
     notes = tuple(getattr(src, "notes", ()))
     return IngestResult(
-        output=str(output), source_format=src.format, rows=rows_done,
-        channels=tuple(layout.channels), reference=tuple(plan.reference),
+        output=str(output),
+        source_format=src.format,
+        rows=rows_done,
+        channels=tuple(layout.channels),
+        reference=tuple(plan.reference),
         nan_counts={c: int(n) for c, n in zip(layout.channels, nan_counts, strict=True)},
-        source=src.label, t_first_s=t_first, t_last_s=float(last_t) if rows_done else math.nan,
-        columns=columns, notes=notes)
+        source=src.label,
+        t_first_s=t_first,
+        t_last_s=float(last_t) if rows_done else math.nan,
+        columns=columns,
+        notes=notes,
+    )

@@ -65,8 +65,13 @@ class Layout:
             "pitch_mm": self.pitch_mm,
             "gap_mm": self.gap_mm,
             "sensors": [
-                {"id": s.id, "x_mm": s.x_mm, "y_mm": s.y_mm, "axes": list(s.axes),
-                 "sensitivity_v_per_t": s.sensitivity_v_per_t}
+                {
+                    "id": s.id,
+                    "x_mm": s.x_mm,
+                    "y_mm": s.y_mm,
+                    "axes": list(s.axes),
+                    "sensitivity_v_per_t": s.sensitivity_v_per_t,
+                }
                 for s in self.sensors
             ],
             "zero": {"x_mm": self.zero_x_mm, "y_mm": self.zero_y_mm},
@@ -85,15 +90,24 @@ class Layout:
         if dup:
             raise FormatError(f"sensors: duplicate id {sorted(dup)[0]!r}", path=path)
         sensors = tuple(
-            Sensor(s["id"], float(s["x_mm"]), float(s["y_mm"]), tuple(s["axes"]),
-                   float(s.get("sensitivity_v_per_t", 8.4)))
+            Sensor(
+                s["id"],
+                float(s["x_mm"]),
+                float(s["y_mm"]),
+                tuple(s["axes"]),
+                float(s.get("sensitivity_v_per_t", 8.4)),
+            )
             for s in doc["sensors"]
         )
         zero = doc.get("zero", {"x_mm": 0.0, "y_mm": 0.0})
-        return cls(pitch_mm=float(doc["pitch_mm"]), sensors=sensors,
-                   name=doc.get("name", Path(str(path)).stem),
-                   gap_mm=float(doc.get("gap_mm", 2.0)),
-                   zero_x_mm=float(zero["x_mm"]), zero_y_mm=float(zero["y_mm"]))
+        return cls(
+            pitch_mm=float(doc["pitch_mm"]),
+            sensors=sensors,
+            name=doc.get("name", Path(str(path)).stem),
+            gap_mm=float(doc.get("gap_mm", 2.0)),
+            zero_x_mm=float(zero["x_mm"]),
+            zero_y_mm=float(zero["y_mm"]),
+        )
 
 
 def load_layout(path_or_name):

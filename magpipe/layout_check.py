@@ -44,38 +44,61 @@ class LayoutCheckResult:
     maps: dict = field(default_factory=dict, repr=False)  # arrays behind the plot
 
     def to_dict(self):
-        return {"layout": self.layout, "dof": self.dof, "grid": self.grid, "bound": self.bound,
-                "worst_pose": self.worst_pose, "ambiguity": self.ambiguity, "notes": self.notes}
+        return {
+            "layout": self.layout,
+            "dof": self.dof,
+            "grid": self.grid,
+            "bound": self.bound,
+            "worst_pose": self.worst_pose,
+            "ambiguity": self.ambiguity,
+            "notes": self.notes,
+        }
 
     def summary(self):
         g = self.grid
-        lines = [f"layout {self.layout}: dof {self.dof}, {g['nx']} x {g['ny']} poses over one "
-                 f"pitch ({g['pitch_mm']:g} mm)"
-                 + (f" x {g['n_theta']} theta in +-{g['theta_range_deg']:g} deg"
-                    if self.dof == 3 else "")
-                 + f", noise {g['noise_mean_v'] * 1e3:.3g} mV mean"]
-        parts = [f"{ax} rms {b['rms']:.4g} {b['unit']}, worst {b['worst']:.4g} {b['unit']}"
-                 for ax, b in self.bound.items() if ax in _UNIT]
+        lines = [
+            f"layout {self.layout}: dof {self.dof}, {g['nx']} x {g['ny']} poses over one "
+            f"pitch ({g['pitch_mm']:g} mm)"
+            + (f" x {g['n_theta']} theta in +-{g['theta_range_deg']:g} deg" if self.dof == 3 else "")
+            + f", noise {g['noise_mean_v'] * 1e3:.3g} mV mean"
+        ]
+        parts = [
+            f"{ax} rms {b['rms']:.4g} {b['unit']}, worst {b['worst']:.4g} {b['unit']}"
+            for ax, b in self.bound.items()
+            if ax in _UNIT
+        ]
         lines.append("Cramer-Rao bound: " + "; ".join(parts))
         if self.bound["singular_poses"]:
-            lines.append(f"the readings do not fix the pose at {self.bound['singular_poses']} "
-                         f"grid poses (singular information)")
+            lines.append(
+                f"the readings do not fix the pose at {self.bound['singular_poses']} "
+                f"grid poses (singular information)"
+            )
         w = self.worst_pose
-        lines.append(f"worst spot: {_pose(w)}: "
-                     + ", ".join(f"{ax} {w[ax + '_bound']:.4g} {_UNIT[ax]}"
-                                 for ax in ("x", "y", "theta") if ax + "_bound" in w))
+        lines.append(
+            f"worst spot: {_pose(w)}: "
+            + ", ".join(
+                f"{ax} {w[ax + '_bound']:.4g} {_UNIT[ax]}" for ax in ("x", "y", "theta") if ax + "_bound" in w
+            )
+        )
         a = self.ambiguity
         pair = a["nearest_pair"]
-        near = ("" if pair is None else
-                f"{_pose(pair['a'])} and {_pose(pair['b'])}, {pair['separation_mm']:.3g} mm "
-                f"apart, readings {pair['distance_sigma']:.3g} sigma apart")
+        near = (
+            ""
+            if pair is None
+            else f"{_pose(pair['a'])} and {_pose(pair['b'])}, {pair['separation_mm']:.3g} mm "
+            f"apart, readings {pair['distance_sigma']:.3g} sigma apart"
+        )
         if a["ambiguous_poses"]:
-            lines.append(f"AMBIGUOUS: {a['ambiguous_poses']} of {a['poses_checked']} poses have "
-                         f"a look-alike farther than {a['exclusion_mm']:.3g} mm within "
-                         f"{a['threshold_sigma']:g} sigma; worst pair {near}")
+            lines.append(
+                f"AMBIGUOUS: {a['ambiguous_poses']} of {a['poses_checked']} poses have "
+                f"a look-alike farther than {a['exclusion_mm']:.3g} mm within "
+                f"{a['threshold_sigma']:g} sigma; worst pair {near}"
+            )
         else:
-            lines.append(f"ambiguity: none within {a['threshold_sigma']:g} sigma"
-                         + (f"; nearest look-alike pair {near}" if pair else ""))
+            lines.append(
+                f"ambiguity: none within {a['threshold_sigma']:g} sigma"
+                + (f"; nearest look-alike pair {near}" if pair else "")
+            )
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -97,46 +120,60 @@ def model_for_layout(model, layout, field_from=None):
     notes = []
     ml = model.layout
     if abs(ml.pitch_mm - layout.pitch_mm) > 1e-9:
-        raise ModelError(f"the layout's pitch is {layout.pitch_mm} mm; the model was fitted "
-                         f"over a {ml.pitch_mm} mm array")
+        raise ModelError(
+            f"the layout's pitch is {layout.pitch_mm} mm; the model was fitted over a {ml.pitch_mm} mm array"
+        )
     index = {s.id: i for i, s in enumerate(ml.sensors)}
     if field_from is not None and field_from not in index:
-        raise ModelError(f"--field-from {field_from}: the model has sensors "
-                         f"{', '.join(index)}")
+        raise ModelError(f"--field-from {field_from}: the model has sensors {', '.join(index)}")
     noise_of = dict(zip(ml.channels, model.noise_v, strict=True))
     off_of = dict(zip(ml.channels, model.offset_v, strict=True))
     coef, noise, offset = [], [], []
     for s in layout.sensors:
         src = s.id if s.id in index else field_from
         if src is None:
-            raise ModelError(f"sensor {s.id} has no field coefficients in the model (it has "
-                             f"{', '.join(index)}): keep the model's sensor ids and move "
-                             f"them, or give --field-from SENSOR")
+            raise ModelError(
+                f"sensor {s.id} has no field coefficients in the model (it has "
+                f"{', '.join(index)}): keep the model's sensor ids and move "
+                f"them, or give --field-from SENSOR"
+            )
         if src != s.id:
             notes.append(f"sensor {s.id} uses the field of model sensor {src}")
         ms = ml.sensors[index[src]]
         need = set(_world_components(s.axes))
         have = set(_world_components(ms.axes))
         if not need <= have:
-            raise ModelError(f"sensor {s.id} reads {'/'.join(s.axes)} but the model fitted "
-                             f"only the {'/'.join(ms.axes)} field of sensor {src}")
+            raise ModelError(
+                f"sensor {s.id} reads {'/'.join(s.axes)} but the model fitted "
+                f"only the {'/'.join(ms.axes)} field of sensor {src}"
+            )
         coef.append(model.coef[index[src]])
         src_noise = [noise_of[f"{src}_{a}"] for a in ms.axes]
         for a in s.axes:
             noise.append(noise_of.get(f"{src}_{a}", float(np.mean(src_noise))))
             offset.append(off_of.get(f"{src}_{a}", 0.0) if src == s.id else 0.0)
-        moved = (abs(ms.x_mm - s.x_mm) > 1e-9 or abs(ms.y_mm - s.y_mm) > 1e-9)
+        moved = abs(ms.x_mm - s.x_mm) > 1e-9 or abs(ms.y_mm - s.y_mm) > 1e-9
         if moved and src == s.id:
-            notes.append(f"sensor {s.id} moved from ({ms.x_mm:g}, {ms.y_mm:g}) to "
-                         f"({s.x_mm:g}, {s.y_mm:g}) mm: its world field evaluated there")
+            notes.append(
+                f"sensor {s.id} moved from ({ms.x_mm:g}, {ms.y_mm:g}) to "
+                f"({s.x_mm:g}, {s.y_mm:g}) mm: its world field evaluated there"
+            )
     if model.residual_map is not None:
-        notes.append("the model's residual maps are left out (they hold where the sensors "
-                     "swept while fitting)")
-    out = replace(model, layout=layout, coef=np.stack(coef), noise_v=np.array(noise, float),
-                  offset_v=np.array(offset, float), residual_map=None)
+        notes.append(
+            "the model's residual maps are left out (they hold where the sensors swept while fitting)"
+        )
+    out = replace(
+        model,
+        layout=layout,
+        coef=np.stack(coef),
+        noise_v=np.array(noise, float),
+        offset_v=np.array(offset, float),
+        residual_map=None,
+    )
     if abs(layout.gap_mm - model.gap_mm) > 1e-9:
-        notes.append(f"field moved from the model's gap {model.gap_mm:g} mm to the layout's "
-                     f"{layout.gap_mm:g} mm")
+        notes.append(
+            f"field moved from the model's gap {model.gap_mm:g} mm to the layout's {layout.gap_mm:g} mm"
+        )
         out = out.with_gap(layout.gap_mm)
     return out, notes
 
@@ -157,8 +194,7 @@ def _local_minima(d2, shape):
     v = d2.reshape((d2.shape[0], *shape))
     vp = np.pad(v, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="wrap")  # x, y are periodic
     c = vp[:, 1:-1, 1:-1]
-    ok = (c <= vp[:, :-2, 1:-1]) & (c <= vp[:, 2:, 1:-1]) & (c <= vp[:, 1:-1, :-2]) \
-        & (c <= vp[:, 1:-1, 2:])
+    ok = (c <= vp[:, :-2, 1:-1]) & (c <= vp[:, 2:, 1:-1]) & (c <= vp[:, 1:-1, :-2]) & (c <= vp[:, 1:-1, 2:])
     if shape[2] > 1:  # theta is not: its edges compare with their one neighbour
         ok[..., 1:] &= v[..., 1:] <= v[..., :-1]
         ok[..., :-1] &= v[..., :-1] <= v[..., 1:]
@@ -185,8 +221,7 @@ def _refine(model, target, start, sw, dof, pitch, theta_lim, iters=25):
     return q, np.sum(((h - target) * sw) ** 2, axis=1)
 
 
-def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, sigmas,
-               keep=4, chunk=256):
+def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, sigmas, keep=4, chunk=256):
     """For each pose: its nearest look-alike (pose, distance in sigma) beyond pitch/20.
 
     Candidates: the local minima of the readings' distance over a candidate grid (other
@@ -209,9 +244,9 @@ def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, si
     best_q = np.full((len(poses), 3), np.nan)
     nq2 = np.sum(hq32**2, axis=1)
     for i in range(0, len(poses), chunk):
-        p = poses[i:i + chunk]
-        a = hp[i:i + chunk]
-        a32 = hp32[i:i + chunk]
+        p = poses[i : i + chunk]
+        a = hp[i : i + chunk]
+        a32 = hp32[i : i + chunk]
         d2 = np.sum(a32**2, axis=1)[:, None] + nq2[None, :] - 2 * a32 @ hq32.T
         # local minima of the readings' distance, away from p: the starts of the refinement
         r, c = np.nonzero(_local_minima(d2, shape))
@@ -233,8 +268,8 @@ def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, si
         d2r = np.where(ok & (sep > excl) & np.isfinite(d2r), d2r, np.inf).reshape(-1, k)
         j = np.argmin(d2r, axis=1)
         rows = np.arange(len(p))
-        best_d[i:i + chunk] = np.sqrt(d2r[rows, j])
-        best_q[i:i + chunk] = q.reshape(-1, k, 3)[rows, j]
+        best_d[i : i + chunk] = np.sqrt(d2r[rows, j])
+        best_q[i : i + chunk] = q.reshape(-1, k, 3)[rows, j]
     # p's own basin: its nearest pose beyond pitch/20 lies on that sphere around p
     dirs = _directions(dof)
     ring = poses[:, None, :] + excl * dirs[None, :, :] * np.array([1.0, 1.0, 1.0 / lever])
@@ -242,8 +277,7 @@ def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, si
         ring[..., 2] = np.clip(ring[..., 2], -theta_lim, theta_lim)
     ring = ring.reshape(-1, 3)
     hr = model.predict(ring[:, 0], ring[:, 1], ring[:, 2])[0] * sw
-    d_ring = np.sqrt(np.sum((hr.reshape(len(poses), len(dirs), -1) - hp[:, None, :]) ** 2,
-                            axis=2))
+    d_ring = np.sqrt(np.sum((hr.reshape(len(poses), len(dirs), -1) - hp[:, None, :]) ** 2, axis=2))
     j = np.argmin(d_ring, axis=1)
     rows = np.arange(len(poses))
     closer = d_ring[rows, j] < best_d
@@ -264,8 +298,9 @@ def _directions(dof, n=48):
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def layout_check(layout, model, *, dof=2, grid=24, theta_range_deg=16.0, n_theta=5,
-                 sigmas=3.0, field_from=None, plots=None):
+def layout_check(
+    layout, model, *, dof=2, grid=24, theta_range_deg=16.0, n_theta=5, sigmas=3.0, field_from=None, plots=None
+):
     """Cramer-Rao bound and ambiguity of ``layout`` over one pitch; a :class:`LayoutCheckResult`.
 
     Parameters
@@ -306,35 +341,73 @@ def layout_check(layout, model, *, dof=2, grid=24, theta_range_deg=16.0, n_theta
     bound = {"singular_poses": int((~fin).sum())}
     for k, ax in enumerate(axes):
         s = std[fin, k] * _SCALE[ax]
-        bound[ax] = {"unit": _UNIT[ax], "rms": float(np.sqrt(np.mean(s**2))) if s.size else None,
-                     "worst": float(np.max(std[:, k]) * _SCALE[ax])}
+        bound[ax] = {
+            "unit": _UNIT[ax],
+            "rms": float(np.sqrt(np.mean(s**2))) if s.size else None,
+            "worst": float(np.max(std[:, k]) * _SCALE[ax]),
+        }
     pos = np.where(fin, np.hypot(std[:, 0], std[:, 1]), np.inf)
     w = int(np.argmax(pos))
-    worst = {"x_mm": float(poses[w, 0]), "y_mm": float(poses[w, 1]),
-             "theta_rad": float(poses[w, 2])}
+    worst = {"x_mm": float(poses[w, 0]), "y_mm": float(poses[w, 1]), "theta_rad": float(poses[w, 2])}
     worst.update({f"{ax}_bound": float(std[w, k] * _SCALE[ax]) for k, ax in enumerate(axes)})
 
     lever = _lever_mm(lay)
-    d, q = _ambiguity(m, poses, dof, pitch, lever, th_lim, 2 * grid if dof == 2 else grid,
-                      max(2 * n_th - 1, 1) if dof == 3 else 1, sigmas)
+    d, q = _ambiguity(
+        m,
+        poses,
+        dof,
+        pitch,
+        lever,
+        th_lim,
+        2 * grid if dof == 2 else grid,
+        max(2 * n_th - 1, 1) if dof == 3 else 1,
+        sigmas,
+    )
     amb = d < sigmas
     nearest = None
     if np.isfinite(d).any():
         i = int(np.argmin(d))
-        nearest = {"a": _pdict(poses[i]), "b": _pdict(q[i]),
-                   "distance_sigma": float(d[i]),
-                   "separation_mm": float(_pose_dist(poses[i], q[i], pitch, lever))}
-    ambiguity = {"poses_checked": int(len(poses)), "ambiguous_poses": int(amb.sum()),
-                 "threshold_sigma": float(sigmas), "exclusion_mm": pitch / 20,
-                 "theta_lever_mm": lever, "nearest_pair": nearest}
-    gridinfo = {"nx": grid, "ny": grid, "n_theta": n_th, "pitch_mm": pitch,
-                "theta_range_deg": float(theta_range_deg) if dof == 3 else 0.0,
-                "noise_mean_v": float(np.mean(m.noise_v))}
-    res = LayoutCheckResult(lay.name, dof, bound, worst, ambiguity, gridinfo, notes,
-                            maps={"x_mm": gx, "y_mm": gy, "theta_rad": gt,
-                                  "std": std.reshape(grid, grid, n_th, dof),
-                                  "distance_sigma": d.reshape(grid, grid, n_th),
-                                  "poses": poses, "partner": q, "ambiguous": amb})
+        nearest = {
+            "a": _pdict(poses[i]),
+            "b": _pdict(q[i]),
+            "distance_sigma": float(d[i]),
+            "separation_mm": float(_pose_dist(poses[i], q[i], pitch, lever)),
+        }
+    ambiguity = {
+        "poses_checked": int(len(poses)),
+        "ambiguous_poses": int(amb.sum()),
+        "threshold_sigma": float(sigmas),
+        "exclusion_mm": pitch / 20,
+        "theta_lever_mm": lever,
+        "nearest_pair": nearest,
+    }
+    gridinfo = {
+        "nx": grid,
+        "ny": grid,
+        "n_theta": n_th,
+        "pitch_mm": pitch,
+        "theta_range_deg": float(theta_range_deg) if dof == 3 else 0.0,
+        "noise_mean_v": float(np.mean(m.noise_v)),
+    }
+    res = LayoutCheckResult(
+        lay.name,
+        dof,
+        bound,
+        worst,
+        ambiguity,
+        gridinfo,
+        notes,
+        maps={
+            "x_mm": gx,
+            "y_mm": gy,
+            "theta_rad": gt,
+            "std": std.reshape(grid, grid, n_th, dof),
+            "distance_sigma": d.reshape(grid, grid, n_th),
+            "poses": poses,
+            "partner": q,
+            "ambiguous": amb,
+        },
+    )
     if plots is not None:
         from .plots import write_bound_map
 

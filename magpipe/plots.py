@@ -69,18 +69,26 @@ def _trajectory(folder, runs, log, out):
     ax = fig.add_subplot()
     if log is not None:
         s = _thin(len(log.t_s))
-        ax.plot(log.reference["x_mm"][s], log.reference["y_mm"][s], color="0.6", lw=3,
-                label="reference", zorder=1)
+        ax.plot(
+            log.reference["x_mm"][s], log.reference["y_mm"][s], color="0.6", lw=3, label="reference", zorder=1
+        )
     for r in runs:
         v = r.cols["valid"]
         s = _thin(int(v.sum()))
-        ax.plot(r.cols["x_mm"][v][s], r.cols["y_mm"][v][s], ".", ms=2,
-                label=f"estimate {r.label} ({r.solver})", zorder=2)
+        ax.plot(
+            r.cols["x_mm"][v][s],
+            r.cols["y_mm"][v][s],
+            ".",
+            ms=2,
+            label=f"estimate {r.label} ({r.solver})",
+            zorder=2,
+        )
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("Trajectory: estimate over reference" if log is not None
-                 else "Trajectory (estimate; no reference)")
+    ax.set_title(
+        "Trajectory: estimate over reference" if log is not None else "Trajectory (estimate; no reference)"
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize="small", markerscale=4)
     _save(fig, folder, "trajectory.png", out)
@@ -130,8 +138,7 @@ def _error_map(folder, runs, log, out):
         c, _, _ = np.histogram2d(rx[ok], ry[ok], bins=bins)
         with np.errstate(invalid="ignore", divide="ignore"):
             m = np.where(c > 0, s / c, np.nan)
-        im = a.pcolormesh(bins[0], bins[1], np.ma.masked_invalid(m.T), cmap="viridis",
-                          shading="flat")
+        im = a.pcolormesh(bins[0], bins[1], np.ma.masked_invalid(m.T), cmap="viridis", shading="flat")
         fig.colorbar(im, ax=a, label="mean |error| (µm)")
         a.set_xlabel("reference x (mm)")
         a.set_ylabel("reference y (mm)")
@@ -212,8 +219,9 @@ def write_bound_map(folder, result):
         fig.colorbar(im, ax=a, label=f"CRLB std {name} (µm)")
         a.set_title(f"Cramér-Rao bound on {name}")
     d = mp["distance_sigma"][:, :, k]
-    im = axs[2].pcolormesh(ex, ey, np.ma.masked_invalid(np.where(np.isfinite(d), d, np.nan).T),
-                           cmap="magma", shading="flat")
+    im = axs[2].pcolormesh(
+        ex, ey, np.ma.masked_invalid(np.where(np.isfinite(d), d, np.nan).T), cmap="magma", shading="flat"
+    )
     fig.colorbar(im, ax=axs[2], label="nearest look-alike (σ, noise-weighted)")
     thr = result.ambiguity["threshold_sigma"]
     axs[2].set_title(f"Ambiguity margin (< {thr:g} σ is ambiguous)")
@@ -231,9 +239,11 @@ def write_bound_map(folder, result):
         a.set_ylabel("y (mm)")
         a.set_aspect("equal", adjustable="box")
     th = "" if result.dof == 2 else f", θ = {np.rad2deg(mp['theta_rad'][k]):.1f}°"
-    where = ("× = worst bound" if on_slice else
-             f"worst bound at θ = {np.rad2deg(w['theta_rad']):.1f}°, "
-             f"({w['x_mm']:.1f}, {w['y_mm']:.1f}) mm")
+    where = (
+        "× = worst bound"
+        if on_slice
+        else f"worst bound at θ = {np.rad2deg(w['theta_rad']):.1f}°, ({w['x_mm']:.1f}, {w['y_mm']:.1f}) mm"
+    )
     fig.suptitle(f"Layout {result.layout} over one pitch (dof {result.dof}{th}); {where}")
     out = []
     _save(fig, folder, "bound_map.png", out)

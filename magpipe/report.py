@@ -23,16 +23,36 @@ import numpy as np
 
 from .errors import GateFailed, InputError
 
-__all__ = ["report", "ReportResult", "RunData", "format_table", "match_times",
-           "standstill_segments", "REPORT_FORMAT", "SUMMARY_FORMAT", "GATE_METRICS"]
+__all__ = [
+    "report",
+    "ReportResult",
+    "RunData",
+    "format_table",
+    "match_times",
+    "standstill_segments",
+    "REPORT_FORMAT",
+    "SUMMARY_FORMAT",
+    "GATE_METRICS",
+]
 
 REPORT_FORMAT = "magpipe.report/1"
 SUMMARY_FORMAT = "magpipe.summary/1"
 GATE_METRICS = ("max", "rmse", "p95", "p99")
 NO_REFERENCE = "accuracy needs a reference (--reference LOG.parquet)"
 KALMAN_SOLVERS = ("ekf", "ukf")  # their NIS is an innovation statistic: E = channels
-TRAJ_READ = ("t_s", "x_mm", "y_mm", "theta_rad", "residual_rms_v", "iterations", "std_x_mm",
-             "std_y_mm", "std_theta_rad", "valid", "nis")
+TRAJ_READ = (
+    "t_s",
+    "x_mm",
+    "y_mm",
+    "theta_rad",
+    "residual_rms_v",
+    "iterations",
+    "std_x_mm",
+    "std_y_mm",
+    "std_theta_rad",
+    "valid",
+    "nis",
+)
 _SCALE = {"x": 1e3, "y": 1e3, "theta": 1e6}  # mm -> um, rad -> urad
 _UNIT = {"x": "um", "y": "um", "theta": "urad"}
 _LEVER_MM = 100.0  # turns an angular rate into a speed for the standstill test
@@ -86,6 +106,7 @@ class ReportResult:
 
 # -- matching and metrics ------------------------------------------------------------------
 
+
 def match_times(t_s, ref_t_s, path="<trajectory>", ref_path="<reference>"):
     """Index (N,) of the reference sample at each trajectory time; InputError if one has none.
 
@@ -109,7 +130,8 @@ def match_times(t_s, ref_t_s, path="<trajectory>", ref_path="<reference>"):
             f"{bad.size} of {len(t)} trajectory samples have no reference sample at the same "
             f"t_s (first at t_s={t[i]!r}; nearest reference t_s={r[j[i]]!r}); the reference "
             f"log spans {r[0]!r}..{r[-1]!r} s: was the trajectory estimated from {ref_path}?",
-            path=path)
+            path=path,
+        )
     return j
 
 
@@ -146,9 +168,13 @@ def _stats(e):
     if e.size == 0:
         return {k: None for k in ("rmse", "mean", "max", "p95", "p99")}
     a = np.abs(e)
-    return {"rmse": float(np.sqrt(np.mean(e**2))), "mean": float(np.mean(e)),
-            "max": float(a.max()), "p95": float(np.percentile(a, 95)),
-            "p99": float(np.percentile(a, 99))}
+    return {
+        "rmse": float(np.sqrt(np.mean(e**2))),
+        "mean": float(np.mean(e)),
+        "max": float(a.max()),
+        "p95": float(np.percentile(a, 95)),
+        "p99": float(np.percentile(a, 99)),
+    }
 
 
 def _pooled_std(e, valid, segs):
@@ -175,8 +201,9 @@ def _crlb_rms(model, x, y, th, dof, channels_ok, chunk=100_000):
     n = 0
     for i in range(0, len(x), chunk):
         sl = slice(i, i + chunk)
-        std = crlb_std(model, x[sl], y[sl], th[sl], dof,
-                       channels_ok=None if channels_ok is None else channels_ok[sl])
+        std = crlb_std(
+            model, x[sl], y[sl], th[sl], dof, channels_ok=None if channels_ok is None else channels_ok[sl]
+        )
         ss += np.sum(std**2, axis=0)
         n += len(std)
     return np.sqrt(ss / n) if n else np.full(dof, np.nan)
@@ -186,8 +213,11 @@ def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     c, idx = run.cols, run.ref_idx
     rx, ry = ref["x_mm"][idx], ref["y_mm"][idx]
     rth = ref["theta_rad"][idx] if "theta_rad" in ref else np.zeros(len(idx))
-    err = {"x": (c["x_mm"] - rx) * 1e3, "y": (c["y_mm"] - ry) * 1e3,
-           "theta": _wrap(c["theta_rad"] - rth) * 1e6}
+    err = {
+        "x": (c["x_mm"] - rx) * 1e3,
+        "y": (c["y_mm"] - ry) * 1e3,
+        "theta": _wrap(c["theta_rad"] - rth) * 1e6,
+    }
     run.err = err
     valid = c["valid"]
     segs = standstill_segments(ref["t_s"][idx], rx, ry, rth, speed_mm_s, min_samples)
@@ -195,12 +225,20 @@ def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     bound = None
     if model is not None and valid.any():
         ok = ref.get("channels_ok")
-        bound = _crlb_rms(model, rx[valid], ry[valid], rth[valid], run.dof,
-                          None if ok is None else ok[idx][valid])
-    acc = {"reference": str(ref_path), "matched_samples": int(len(idx)),
-           "standstill": {"segments": len(segs), "samples": int(sum(b - a for a, b in segs)),
-                          "speed_below_mm_s": speed_mm_s, "min_samples": min_samples},
-           "slips": None}
+        bound = _crlb_rms(
+            model, rx[valid], ry[valid], rth[valid], run.dof, None if ok is None else ok[idx][valid]
+        )
+    acc = {
+        "reference": str(ref_path),
+        "matched_samples": int(len(idx)),
+        "standstill": {
+            "segments": len(segs),
+            "samples": int(sum(b - a for a, b in segs)),
+            "speed_below_mm_s": speed_mm_s,
+            "min_samples": min_samples,
+        },
+        "slips": None,
+    }
     any_slip = np.zeros(len(idx), bool)
     for k, ax in enumerate(axes):
         e = err[ax]
@@ -213,11 +251,13 @@ def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
             m["slip_events"] = _slip_events(slip[valid])
         b = None if bound is None else float(bound[k] * _SCALE[ax])
         m["crlb_rms"] = b
-        m["efficiency"] = (m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b)
-                           else None)
+        m["efficiency"] = m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b) else None
         acc[ax] = m
-    acc["slips"] = {"samples": int(any_slip.sum()), "events": _slip_events(any_slip[valid]),
-                    "half_pitch_mm": pitch_mm / 2}
+    acc["slips"] = {
+        "samples": int(any_slip.sum()),
+        "events": _slip_events(any_slip[valid]),
+        "half_pitch_mm": pitch_mm / 2,
+    }
     return acc
 
 
@@ -233,8 +273,10 @@ def _consistency(run):
         if ax == "theta" and run.dof != 3:
             continue
         s = c[col][valid & np.isfinite(c[col])]
-        prec[ax] = {"unit": _UNIT[ax],
-                    "std_rms": float(np.sqrt(np.mean(s**2)) * _SCALE[ax]) if s.size else None}
+        prec[ax] = {
+            "unit": _UNIT[ax],
+            "std_rms": float(np.sqrt(np.mean(s**2)) * _SCALE[ax]) if s.size else None,
+        }
     nis = c["nis"][valid & np.isfinite(c["nis"])]
     kalman = run.solver in KALMAN_SOLVERS
     expected = None if n_ch is None else (n_ch if kalman else n_ch - run.dof)
@@ -242,18 +284,29 @@ def _consistency(run):
     stats = meta.get("stats") or {}
     thr = None
     if stats.get("elapsed_s") is not None:
-        thr = {"samples": stats.get("samples"), "elapsed_s": stats.get("elapsed_s"),
-               "samples_per_s": stats.get("samples_per_s")}
+        thr = {
+            "samples": stats.get("samples"),
+            "elapsed_s": stats.get("elapsed_s"),
+            "samples_per_s": stats.get("samples_per_s"),
+        }
     return {
-        "residual_rms_v": {"mean": float(res.mean()) if res.size else None,
-                           "p95": float(np.percentile(res, 95)) if res.size else None},
-        "iterations": {"mean": float(it.mean()) if it.size else None,
-                       "max": int(it.max()) if it.size else None},
+        "residual_rms_v": {
+            "mean": float(res.mean()) if res.size else None,
+            "p95": float(np.percentile(res, 95)) if res.size else None,
+        },
+        "iterations": {
+            "mean": float(it.mean()) if it.size else None,
+            "max": int(it.max()) if it.size else None,
+        },
         "noise_v": meta.get("noise_v") or {},
         "precision": prec,
-        "nis": {"mean": nis_mean, "expected": expected, "channels": n_ch,
-                "statistic": "innovation (channels)" if kalman else "residual (channels - dof)",
-                "ratio": nis_mean / expected if nis_mean is not None and expected else None},
+        "nis": {
+            "mean": nis_mean,
+            "expected": expected,
+            "channels": n_ch,
+            "statistic": "innovation (channels)" if kalman else "residual (channels - dof)",
+            "ratio": nis_mean / expected if nis_mean is not None and expected else None,
+        },
         "throughput": thr,
         "events": stats.get("events") or {},
         "rejected": stats.get("rejected") or {},
@@ -261,6 +314,7 @@ def _consistency(run):
 
 
 # -- loading ---------------------------------------------------------------------------------
+
 
 def _load_run(path, index):
     from .estimate import TRAJ_FORMAT
@@ -278,8 +332,11 @@ def _load_reference(path):
 
     lg = read_log(path)
     if not lg.has_reference:
-        raise InputError("the log has no reference columns x_mm, y_mm; a report's accuracy "
-                         "needs a log with the true positions", path=path)
+        raise InputError(
+            "the log has no reference columns x_mm, y_mm; a report's accuracy "
+            "needs a log with the true positions",
+            path=path,
+        )
     ref = {"t_s": lg.t_s, **lg.reference}
     ref["channels_ok"] = np.isfinite(lg.readings_v)
     return lg, ref
@@ -289,8 +346,7 @@ def _same_file(logged, reference, traj_path):
     """Whether the log a trajectory names is the reference (unknown counts as the same)."""
     if not logged:
         return True
-    cands = [Path(logged)] if Path(logged).is_absolute() else \
-        [Path(logged), Path(traj_path).parent / logged]
+    cands = [Path(logged)] if Path(logged).is_absolute() else [Path(logged), Path(traj_path).parent / logged]
     for c in cands:
         if c.is_file():
             try:
@@ -307,8 +363,7 @@ def _find_model(run, model_path):
     if model_path is None:
         p = run.meta.get("model_path")
         if not p:
-            return None, (f"{run.label}: no Cramer-Rao bound: the trajectory names no model "
-                          "(give --model)")
+            return None, (f"{run.label}: no Cramer-Rao bound: the trajectory names no model (give --model)")
         cands = [Path(p)] if Path(p).is_absolute() else [Path(p), Path(run.path).parent / p]
         found = next((c for c in cands if c.is_file()), None)
         if found is None:
@@ -324,8 +379,7 @@ def _bound_model(model, run, model_path):
     from .layout import Layout
 
     if run.meta.get("layout"):
-        check_model_fits_log(model, Layout.from_dict(run.meta["layout"]), run.path,
-                             str(model_path))
+        check_model_fits_log(model, Layout.from_dict(run.meta["layout"]), run.path, str(model_path))
     used = run.meta.get("model") or {}
     # the same preparation as estimate's: its gap, then its noise (the fingerprint covers both)
     if used.get("gap_mm") is not None:
@@ -336,16 +390,31 @@ def _bound_model(model, run, model_path):
     fp = used.get("fingerprint")
     note = None
     if fp and fp != model_fingerprint(model):
-        note = (f"{run.label}: the model for the Cramer-Rao bound ({model_path}) is not the "
-                f"one the estimate used")
+        note = (
+            f"{run.label}: the model for the Cramer-Rao bound ({model_path}) is not the one the estimate used"
+        )
     return model, note
 
 
 # -- the entry point -------------------------------------------------------------------------
 
-def report(trajectories, output, *, reference=None, model=None, json_path=None, mcap=None,
-           plots=None, caltable=None, fail_above_um=None, metric="max",
-           mcap_max_rate_hz=200.0, standstill_speed_mm_s=0.2, standstill_min_samples=50):
+
+def report(
+    trajectories,
+    output,
+    *,
+    reference=None,
+    model=None,
+    json_path=None,
+    mcap=None,
+    plots=None,
+    caltable=None,
+    fail_above_um=None,
+    metric="max",
+    mcap_max_rate_hz=200.0,
+    standstill_speed_mm_s=0.2,
+    standstill_min_samples=50,
+):
     """Report on one or more trajectories; write the outputs; return a :class:`ReportResult`.
 
     Parameters
@@ -373,8 +442,9 @@ def report(trajectories, output, *, reference=None, model=None, json_path=None, 
         if not (math.isfinite(fail_above_um) and fail_above_um > 0):
             raise InputError(f"--fail-above-um must be a positive number; got {fail_above_um}")
         if reference is None:
-            raise InputError("--fail-above-um gates the accuracy, which needs a reference "
-                             "(--reference LOG.parquet)")
+            raise InputError(
+                "--fail-above-um gates the accuracy, which needs a reference (--reference LOG.parquet)"
+            )
     if mcap_max_rate_hz is not None and not mcap_max_rate_hz > 0:
         raise InputError(f"the MCAP rate limit must be positive; got {mcap_max_rate_hz} Hz")
     outs = [o for o in (output, json_path, mcap) if o is not None and str(o) != "-"]
@@ -403,16 +473,25 @@ def report(trajectories, output, *, reference=None, model=None, json_path=None, 
         for r in runs:
             r.ref_idx = match_times(r.cols["t_s"], ref["t_s"], r.path, reference)
             if not _same_file(r.meta.get("log"), reference, r.path):
-                notes.append(f"{r.label} was estimated from {r.meta.get('log')}, not from the "
-                             f"reference {reference}: matched by t_s only")
+                notes.append(
+                    f"{r.label} was estimated from {r.meta.get('log')}, not from the "
+                    f"reference {reference}: matched by t_s only"
+                )
     else:
         notes.append(NO_REFERENCE)
 
     run_docs = []
     for r in runs:
-        doc = {"run": r.index, "label": r.label, "trajectory": r.path, "solver": r.solver,
-               "dof": r.dof, "samples": int(len(r.cols["t_s"])),
-               "valid_share": float(np.mean(r.cols["valid"])), "accuracy": None}
+        doc = {
+            "run": r.index,
+            "label": r.label,
+            "trajectory": r.path,
+            "solver": r.solver,
+            "dof": r.dof,
+            "samples": int(len(r.cols["t_s"])),
+            "valid_share": float(np.mean(r.cols["valid"])),
+            "accuracy": None,
+        }
         if ref is not None:
             bmodel, bnote = _find_model(r, model)
             if bnote:
@@ -422,14 +501,18 @@ def report(trajectories, output, *, reference=None, model=None, json_path=None, 
                 if bnote:
                     notes.append(bnote)
             pitch = float((r.meta.get("layout") or log.layout.to_dict())["pitch_mm"])
-            doc["accuracy"] = _accuracy(r, ref, reference, bmodel, pitch,
-                                        standstill_speed_mm_s, standstill_min_samples)
-            doc["accuracy"]["crlb_noise"] = ("the estimate's assumed noise (noise_v)"
-                                             if bmodel is not None else None)
+            doc["accuracy"] = _accuracy(
+                r, ref, reference, bmodel, pitch, standstill_speed_mm_s, standstill_min_samples
+            )
+            doc["accuracy"]["crlb_noise"] = (
+                "the estimate's assumed noise (noise_v)" if bmodel is not None else None
+            )
             st = doc["accuracy"]["standstill"]
-            notes.append(f"{r.label}: {st['segments']} standstill segment"
-                         f"{'' if st['segments'] == 1 else 's'} found "
-                         f"({st['samples']} samples) for the resolution")
+            notes.append(
+                f"{r.label}: {st['segments']} standstill segment"
+                f"{'' if st['segments'] == 1 else 's'} found "
+                f"({st['samples']} samples) for the resolution"
+            )
         doc.update(_consistency(r))
         run_docs.append(doc)
 
@@ -440,10 +523,13 @@ def report(trajectories, output, *, reference=None, model=None, json_path=None, 
             for ax in ("x", "y"):
                 v = d["accuracy"][ax][metric]
                 if v is None or not v <= fail_above_um:
-                    failures.append({"run": d["run"], "label": d["label"], "axis": ax,
-                                     "value_um": v})
-        gate = {"metric": metric, "threshold_um": float(fail_above_um),
-                "passed": not failures, "failures": failures}
+                    failures.append({"run": d["run"], "label": d["label"], "axis": ax, "value_um": v})
+        gate = {
+            "metric": metric,
+            "threshold_um": float(fail_above_um),
+            "passed": not failures,
+            "failures": failures,
+        }
 
     result = ReportResult({}, runs)
     if mcap is not None:
@@ -456,34 +542,41 @@ def report(trajectories, output, *, reference=None, model=None, json_path=None, 
         info = write_report_mcap(mcap, runs, log, caltable=cal, max_rate_hz=mcap_max_rate_hz)
         result.outputs["mcap"] = str(mcap)
         if info["decimated"]:
-            notes.append(f"MCAP decimated to at most {mcap_max_rate_hz:g} Hz "
-                         f"(every sample is in {output})")
+            notes.append(f"MCAP decimated to at most {mcap_max_rate_hz:g} Hz (every sample is in {output})")
     if plots is not None:
         from .plots import write_plots
 
         result.outputs["plots"] = write_plots(plots, runs, log)
-    result.summary = _clean({"format": SUMMARY_FORMAT, "reference": None if reference is None
-                             else str(reference), "has_reference": reference is not None,
-                             "notes": notes, "gate": gate, "runs": run_docs})
+    result.summary = _clean(
+        {
+            "format": SUMMARY_FORMAT,
+            "reference": None if reference is None else str(reference),
+            "has_reference": reference is not None,
+            "notes": notes,
+            "gate": gate,
+            "runs": run_docs,
+        }
+    )
     _write_parquet(output, runs, result.summary)
     result.outputs["report"] = str(output)
     if json_path is not None:
         _write_json(json_path, result.summary)
         result.outputs["json"] = str(json_path)
     if gate is not None and not gate["passed"]:
-        worst = max(gate["failures"], key=lambda f: -1 if f["value_um"] is None
-                    else f["value_um"])
-        val = "none (no valid sample)" if worst["value_um"] is None else \
-            f"{worst['value_um']:.4g} um"
-        exc = GateFailed(f"gate failed: {metric} error of {worst['axis']} is {val} on "
-                         f"{worst['label']}, above {fail_above_um:g} um "
-                         f"({len(gate['failures'])} axis/run failing)")
+        worst = max(gate["failures"], key=lambda f: -1 if f["value_um"] is None else f["value_um"])
+        val = "none (no valid sample)" if worst["value_um"] is None else f"{worst['value_um']:.4g} um"
+        exc = GateFailed(
+            f"gate failed: {metric} error of {worst['axis']} is {val} on "
+            f"{worst['label']}, above {fail_above_um:g} um "
+            f"({len(gate['failures'])} axis/run failing)"
+        )
         exc.result = result
         raise exc
     return result
 
 
 # -- writing ---------------------------------------------------------------------------------
+
 
 def _clean(obj):
     """JSON-safe copy: numpy scalars to Python, NaN and inf to None."""
@@ -522,8 +615,7 @@ def metrics_rows(summary):
 
     def walk(d, path, run):
         for k, v in d.items():
-            if k in ("unit", "run", "label", "trajectory", "solver", "reference", "statistic",
-                     "crlb_noise"):
+            if k in ("unit", "run", "label", "trajectory", "solver", "reference", "statistic", "crlb_noise"):
                 continue
             p = (*path, k)
             if v is None and k in ("accuracy", "throughput"):
@@ -531,8 +623,15 @@ def metrics_rows(summary):
             if isinstance(v, dict):
                 walk(v, p, run)
             elif isinstance(v, (int, float)) and not isinstance(v, bool) or v is None:
-                rows.append({"run": run["run"], "label": run["label"], "metric": ".".join(p),
-                             "unit": _unit(p), "value": v})
+                rows.append(
+                    {
+                        "run": run["run"],
+                        "label": run["label"],
+                        "metric": ".".join(p),
+                        "unit": _unit(p),
+                        "value": v,
+                    }
+                )
 
     for run in summary["runs"]:
         walk(run, (), run)
@@ -542,19 +641,32 @@ def metrics_rows(summary):
 def _write_parquet(path, runs, summary):
     from .io.table import TableWriter
 
-    meta = {"format": REPORT_FORMAT, "reference": summary["reference"],
-            "trajectories": [r.path for r in runs], "summary": summary,
-            "metrics": metrics_rows(summary)}
+    meta = {
+        "format": REPORT_FORMAT,
+        "reference": summary["reference"],
+        "trajectories": [r.path for r in runs],
+        "summary": summary,
+        "metrics": metrics_rows(summary),
+    }
     with TableWriter(path, meta) as w:
         for r in runs:
             n = len(r.cols["t_s"])
             nan = np.full(n, np.nan)
             e = r.err or {}
-            w.write({"t_s": r.cols["t_s"], "run": np.full(n, r.index, np.int64),
-                     "x_mm": r.cols["x_mm"], "y_mm": r.cols["y_mm"],
-                     "err_x_um": e.get("x", nan), "err_y_um": e.get("y", nan),
-                     "err_theta_urad": e.get("theta", nan), "valid": r.cols["valid"],
-                     "residual_rms_v": r.cols["residual_rms_v"], "nis": r.cols["nis"]})
+            w.write(
+                {
+                    "t_s": r.cols["t_s"],
+                    "run": np.full(n, r.index, np.int64),
+                    "x_mm": r.cols["x_mm"],
+                    "y_mm": r.cols["y_mm"],
+                    "err_x_um": e.get("x", nan),
+                    "err_y_um": e.get("y", nan),
+                    "err_theta_urad": e.get("theta", nan),
+                    "valid": r.cols["valid"],
+                    "residual_rms_v": r.cols["residual_rms_v"],
+                    "nis": r.cols["nis"],
+                }
+            )
 
 
 def _write_json(path, summary):
@@ -573,14 +685,24 @@ def _write_json(path, summary):
 
 # -- the table -------------------------------------------------------------------------------
 
+
 def _num(v, unit=""):
     if v is None:
         return "-"
     if isinstance(v, (int, np.integer)) and not isinstance(v, bool):
         return f"{v:,d}"
     a = abs(v)
-    s = (f"{v:,.0f}" if a >= 1e4 else f"{v:.1f}" if a >= 100 else f"{v:.2f}" if a >= 1
-         else f"{v:.3f}" if a >= 0.01 else f"{v:.3g}")
+    s = (
+        f"{v:,.0f}"
+        if a >= 1e4
+        else f"{v:.1f}"
+        if a >= 100
+        else f"{v:.2f}"
+        if a >= 1
+        else f"{v:.3f}"
+        if a >= 0.01
+        else f"{v:.3g}"
+    )
     return s + unit
 
 
@@ -595,66 +717,98 @@ def _get(d, *keys):
 def format_table(summary):
     """The summary as a plain-text table: a row per metric, a column per run."""
     runs = summary["runs"]
-    rows = [("", [r["label"] for r in runs]), ("solver", [r["solver"] for r in runs]),
-            ("samples", [_num(r["samples"]) for r in runs]),
-            ("valid", [f"{100 * r['valid_share']:.2f} %" for r in runs])]
+    rows = [
+        ("", [r["label"] for r in runs]),
+        ("solver", [r["solver"] for r in runs]),
+        ("samples", [_num(r["samples"]) for r in runs]),
+        ("valid", [f"{100 * r['valid_share']:.2f} %" for r in runs]),
+    ]
     if summary["has_reference"]:
         rows.append(("accuracy (estimate - reference)", None))
         axes = ("x", "y", "theta") if any(r["dof"] == 3 for r in runs) else ("x", "y")
         for ax in axes:
             u = _UNIT[ax]
-            for key, name in (("rmse", "RMSE"), ("mean", "mean"), ("max", "max |e|"),
-                              ("p95", "p95 |e|"), ("p99", "p99 |e|"),
-                              ("resolution", "resolution"), ("crlb_rms", "CRLB rms")):
-                rows.append((f"  {ax} {name} [{u}]",
-                             [_num(_get(r, "accuracy", ax, key)) for r in runs]))
-            rows.append((f"  {ax} RMSE / CRLB",
-                         [_num(_get(r, "accuracy", ax, "efficiency")) for r in runs]))
-        rows.append(("  standstill segments",
-                     [_num(_get(r, "accuracy", "standstill", "segments")) for r in runs]))
-        rows.append(("  period slips (samples/events)",
-                     [f"{_get(r, 'accuracy', 'slips', 'samples')}/"
-                      f"{_get(r, 'accuracy', 'slips', 'events')}" for r in runs]))
+            for key, name in (
+                ("rmse", "RMSE"),
+                ("mean", "mean"),
+                ("max", "max |e|"),
+                ("p95", "p95 |e|"),
+                ("p99", "p99 |e|"),
+                ("resolution", "resolution"),
+                ("crlb_rms", "CRLB rms"),
+            ):
+                rows.append((f"  {ax} {name} [{u}]", [_num(_get(r, "accuracy", ax, key)) for r in runs]))
+            rows.append((f"  {ax} RMSE / CRLB", [_num(_get(r, "accuracy", ax, "efficiency")) for r in runs]))
+        rows.append(
+            ("  standstill segments", [_num(_get(r, "accuracy", "standstill", "segments")) for r in runs])
+        )
+        rows.append(
+            (
+                "  period slips (samples/events)",
+                [
+                    f"{_get(r, 'accuracy', 'slips', 'samples')}/{_get(r, 'accuracy', 'slips', 'events')}"
+                    for r in runs
+                ],
+            )
+        )
     rows.append(("consistency", None))
-    rows.append(("  residual mean [mV]", [_num(_ms(_get(r, "residual_rms_v", "mean")))
-                                          for r in runs]))
-    rows.append(("  residual p95 [mV]", [_num(_ms(_get(r, "residual_rms_v", "p95")))
-                                         for r in runs]))
-    rows.append(("  iterations mean/max", [f"{_num(_get(r, 'iterations', 'mean'))}/"
-                                           f"{_num(_get(r, 'iterations', 'max'))}"
-                                           for r in runs]))
+    rows.append(("  residual mean [mV]", [_num(_ms(_get(r, "residual_rms_v", "mean"))) for r in runs]))
+    rows.append(("  residual p95 [mV]", [_num(_ms(_get(r, "residual_rms_v", "p95"))) for r in runs]))
+    rows.append(
+        (
+            "  iterations mean/max",
+            [f"{_num(_get(r, 'iterations', 'mean'))}/{_num(_get(r, 'iterations', 'max'))}" for r in runs],
+        )
+    )
     for ax in ("x", "y", "theta"):
         if any(ax in r["precision"] for r in runs):
-            rows.append((f"  {ax} precision (cov) [{_UNIT[ax]}]",
-                         [_num(_get(r, "precision", ax, "std_rms")) for r in runs]))
-    rows.append(("  NIS mean/expected", [f"{_num(_get(r, 'nis', 'mean'))}/"
-                                         f"{_num(_get(r, 'nis', 'expected'))}" for r in runs]))
+            rows.append(
+                (
+                    f"  {ax} precision (cov) [{_UNIT[ax]}]",
+                    [_num(_get(r, "precision", ax, "std_rms")) for r in runs],
+                )
+            )
+    rows.append(
+        (
+            "  NIS mean/expected",
+            [f"{_num(_get(r, 'nis', 'mean'))}/{_num(_get(r, 'nis', 'expected'))}" for r in runs],
+        )
+    )
     rows.append(("  NIS ratio", [_num(_get(r, "nis", "ratio")) for r in runs]))
-    rows.append(("  noise mean [mV]", [_num(_ms(np.mean(list(r["noise_v"].values())))
-                                            if r["noise_v"] else None) for r in runs]))
-    rows.append(("  throughput [samples/s]",
-                 [_num(_get(r, "throughput", "samples_per_s")) for r in runs]))
+    rows.append(
+        (
+            "  noise mean [mV]",
+            [_num(_ms(np.mean(list(r["noise_v"].values()))) if r["noise_v"] else None) for r in runs],
+        )
+    )
+    rows.append(("  throughput [samples/s]", [_num(_get(r, "throughput", "samples_per_s")) for r in runs]))
     for group in ("events", "rejected"):
         names = sorted({k for r in runs for k, v in r[group].items() if v})
         for k in names:
-            rows.append((f"  {group[:-1] if group == 'events' else 'rejected'} {k}",
-                         [_num(r[group].get(k)) for r in runs]))
+            rows.append(
+                (
+                    f"  {group[:-1] if group == 'events' else 'rejected'} {k}",
+                    [_num(r[group].get(k)) for r in runs],
+                )
+            )
     w0 = max(len(name) for name, _ in rows)
-    widths = [max(len(str(cells[i])) for _, cells in rows if cells is not None)
-              for i in range(len(runs))]
+    widths = [max(len(str(cells[i])) for _, cells in rows if cells is not None) for i in range(len(runs))]
     lines = []
     for name, cells in rows:
         if cells is None:
             lines.append(name)
             continue
-        lines.append(name.ljust(w0) + "".join("  " + str(c).rjust(w)
-                                              for c, w in zip(cells, widths, strict=True)))
+        lines.append(
+            name.ljust(w0) + "".join("  " + str(c).rjust(w) for c, w in zip(cells, widths, strict=True))
+        )
     for note in summary["notes"]:
         lines.append(f"note: {note}")
     gate = summary["gate"]
     if gate is not None:
-        lines.append(f"gate: {gate['metric']} of x and y <= {gate['threshold_um']:g} um: "
-                     + ("passed" if gate["passed"] else "FAILED"))
+        lines.append(
+            f"gate: {gate['metric']} of x and y <= {gate['threshold_um']:g} um: "
+            + ("passed" if gate["passed"] else "FAILED")
+        )
     return "\n".join(lines)
 
 

@@ -29,17 +29,32 @@ __all__ = ["write_report_mcap", "decimate", "POSE_IN_FRAME_SCHEMA", "GRID_SCHEMA
 
 FRAME_ID = "magnet_array"
 
-_TIME = {"type": "object", "title": "time",
-         "properties": {"sec": {"type": "integer", "minimum": 0},
-                        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
-_VEC3 = {"title": "foxglove.Vector3", "type": "object",
-         "properties": {a: {"type": "number"} for a in "xyz"}, "required": ["x", "y", "z"]}
-_QUAT = {"title": "foxglove.Quaternion", "type": "object",
-         "properties": {a: {"type": "number"} for a in "xyzw"},
-         "required": ["x", "y", "z", "w"]}
-_POSE = {"title": "foxglove.Pose", "type": "object",
-         "properties": {"position": _VEC3, "orientation": _QUAT},
-         "required": ["position", "orientation"]}
+_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
+    },
+}
+_VEC3 = {
+    "title": "foxglove.Vector3",
+    "type": "object",
+    "properties": {a: {"type": "number"} for a in "xyz"},
+    "required": ["x", "y", "z"],
+}
+_QUAT = {
+    "title": "foxglove.Quaternion",
+    "type": "object",
+    "properties": {a: {"type": "number"} for a in "xyzw"},
+    "required": ["x", "y", "z", "w"],
+}
+_POSE = {
+    "title": "foxglove.Pose",
+    "type": "object",
+    "properties": {"position": _VEC3, "orientation": _QUAT},
+    "required": ["position", "orientation"],
+}
 
 # Foxglove's well-known schemas (foxglove-sdk schemas/jsonschema), the fields magpipe writes
 POSE_IN_FRAME_SCHEMA = {
@@ -49,10 +64,15 @@ POSE_IN_FRAME_SCHEMA = {
     "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE},
     "required": ["timestamp", "frame_id", "pose"],
 }
-_NUMERIC_TYPE = {"title": "foxglove.NumericType",
-                 "oneOf": [{"title": t, "const": i} for i, t in enumerate(
-                     ("UNKNOWN", "UINT8", "INT8", "UINT16", "INT16", "UINT32", "INT32",
-                      "FLOAT32", "FLOAT64"))]}
+_NUMERIC_TYPE = {
+    "title": "foxglove.NumericType",
+    "oneOf": [
+        {"title": t, "const": i}
+        for i, t in enumerate(
+            ("UNKNOWN", "UINT8", "INT8", "UINT16", "INT16", "UINT32", "INT32", "FLOAT32", "FLOAT64")
+        )
+    ],
+}
 GRID_SCHEMA = {
     "title": "foxglove.Grid",
     "description": "A 2D grid of data",
@@ -62,15 +82,25 @@ GRID_SCHEMA = {
         "frame_id": {"type": "string"},
         "pose": _POSE,
         "column_count": {"type": "integer", "minimum": 0},
-        "cell_size": {"title": "foxglove.Vector2", "type": "object",
-                      "properties": {"x": {"type": "number"}, "y": {"type": "number"}}},
+        "cell_size": {
+            "title": "foxglove.Vector2",
+            "type": "object",
+            "properties": {"x": {"type": "number"}, "y": {"type": "number"}},
+        },
         "row_stride": {"type": "integer", "minimum": 0},
         "cell_stride": {"type": "integer", "minimum": 0},
-        "fields": {"type": "array", "items": {
-            "title": "foxglove.PackedElementField", "type": "object",
-            "properties": {"name": {"type": "string"},
-                           "offset": {"type": "integer", "minimum": 0},
-                           "type": _NUMERIC_TYPE}}},
+        "fields": {
+            "type": "array",
+            "items": {
+                "title": "foxglove.PackedElementField",
+                "type": "object",
+                "properties": {
+                    "name": {"type": "string"},
+                    "offset": {"type": "integer", "minimum": 0},
+                    "type": _NUMERIC_TYPE,
+                },
+            },
+        },
         "data": {"type": "string", "contentEncoding": "base64"},
     },
 }
@@ -79,8 +109,7 @@ ERROR_SCHEMA = {
     "title": "magpipe.PoseError",
     "description": "Estimate minus reference; null where the estimate is not finite",
     "type": "object",
-    "properties": {"err_x_um": _NUM, "err_y_um": _NUM, "err_theta_urad": _NUM,
-                   "valid": {"type": "boolean"}},
+    "properties": {"err_x_um": _NUM, "err_y_um": _NUM, "err_theta_urad": _NUM, "valid": {"type": "boolean"}},
     "required": ["err_x_um", "err_y_um", "err_theta_urad", "valid"],
 }
 RESIDUAL_SCHEMA = {
@@ -125,17 +154,24 @@ def _stamp(ns):
 
 
 def _pose_msg(ns, x_mm, y_mm, th):
-    return {"timestamp": _stamp(ns), "frame_id": FRAME_ID,
-            "pose": {"position": {"x": x_mm * 1e-3, "y": y_mm * 1e-3, "z": 0.0},
-                     "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(th / 2),
-                                     "w": math.cos(th / 2)}}}
+    return {
+        "timestamp": _stamp(ns),
+        "frame_id": FRAME_ID,
+        "pose": {
+            "position": {"x": x_mm * 1e-3, "y": y_mm * 1e-3, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(th / 2), "w": math.cos(th / 2)},
+        },
+    }
 
 
 def _raw_schema(channels):
-    return {"title": "magpipe.RawReadings",
-            "description": "Raw Hall readings of the reference log, V (null = missing)",
-            "type": "object", "properties": {c: _NUM for c in channels},
-            "required": list(channels)}
+    return {
+        "title": "magpipe.RawReadings",
+        "description": "Raw Hall readings of the reference log, V (null = missing)",
+        "type": "object",
+        "properties": {c: _NUM for c in channels},
+        "required": list(channels),
+    }
 
 
 def _read_caltable(path):
@@ -152,8 +188,11 @@ def _read_caltable(path):
         if np.issubdtype(arr.dtype, np.number) or arr.dtype == bool:
             cols[name] = arr.astype(float)
     if len(tab) == 0 or not ({"x_mm", "y_mm"} <= cols.keys()):
-        raise InputError(f"a calibration table needs rows with x_mm, y_mm (cell centres); "
-                         f"got columns {', '.join(tab.column_names) or 'none'}", path=path)
+        raise InputError(
+            f"a calibration table needs rows with x_mm, y_mm (cell centres); "
+            f"got columns {', '.join(tab.column_names) or 'none'}",
+            path=path,
+        )
     x, y = cols["x_mm"], cols["y_mm"]
 
     def step(v):
@@ -185,16 +224,23 @@ def _read_caltable(path):
 def _grid_msg(ns, origin_mm, cell_mm, fields):
     names = list(fields)
     ny, nx = next(iter(fields.values())).shape if fields else (0, 0)
-    packed = np.stack([fields[n].astype("<f4") for n in names], axis=-1) if names else \
-        np.zeros((ny, nx, 0), "<f4")
-    return {"timestamp": _stamp(ns), "frame_id": FRAME_ID,
-            "pose": {"position": {"x": origin_mm[0] * 1e-3, "y": origin_mm[1] * 1e-3, "z": 0.0},
-                     "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-            "column_count": int(nx),
-            "cell_size": {"x": cell_mm[0] * 1e-3, "y": cell_mm[1] * 1e-3},
-            "row_stride": int(nx * 4 * len(names)), "cell_stride": int(4 * len(names)),
-            "fields": [{"name": n, "offset": 4 * i, "type": 7} for i, n in enumerate(names)],
-            "data": base64.b64encode(np.ascontiguousarray(packed).tobytes()).decode("ascii")}
+    packed = (
+        np.stack([fields[n].astype("<f4") for n in names], axis=-1) if names else np.zeros((ny, nx, 0), "<f4")
+    )
+    return {
+        "timestamp": _stamp(ns),
+        "frame_id": FRAME_ID,
+        "pose": {
+            "position": {"x": origin_mm[0] * 1e-3, "y": origin_mm[1] * 1e-3, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+        "column_count": int(nx),
+        "cell_size": {"x": cell_mm[0] * 1e-3, "y": cell_mm[1] * 1e-3},
+        "row_stride": int(nx * 4 * len(names)),
+        "cell_stride": int(4 * len(names)),
+        "fields": [{"name": n, "offset": 4 * i, "type": 7} for i, n in enumerate(names)],
+        "data": base64.b64encode(np.ascontiguousarray(packed).tobytes()).decode("ascii"),
+    }
 
 
 def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0):
@@ -223,8 +269,17 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
     def add(topic, schema, t_s, build):
         keep = decimate(t_s, max_rate_hz)
         dt = np.median(np.diff(t_s)) if len(t_s) > 1 else 0.0
-        streams.append((topic, schema, _ns(np.asarray(t_s)[keep]), keep, build,
-                        len(t_s), float(1 / dt) if dt > 0 else None))
+        streams.append(
+            (
+                topic,
+                schema,
+                _ns(np.asarray(t_s)[keep]),
+                keep,
+                build,
+                len(t_s),
+                float(1 / dt) if dt > 0 else None,
+            )
+        )
 
     multi = len(runs) > 1
     if log is not None and runs:
@@ -237,30 +292,59 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
         raw = log.readings_v[sl]
         ch = list(log.layout.channels)
         schemas["magpipe.RawReadings"] = _raw_schema(ch)
-        add("/pose/reference", "foxglove.PoseInFrame", lt,
-            lambda i, ns: _pose_msg(ns, ref["x_mm"][i], ref["y_mm"][i], rth[i]))
-        add("/raw", "magpipe.RawReadings", lt,
-            lambda i, ns: {c: _f(raw[i, k]) for k, c in enumerate(ch)})
+        add(
+            "/pose/reference",
+            "foxglove.PoseInFrame",
+            lt,
+            lambda i, ns: _pose_msg(ns, ref["x_mm"][i], ref["y_mm"][i], rth[i]),
+        )
+        add("/raw", "magpipe.RawReadings", lt, lambda i, ns: {c: _f(raw[i, k]) for k, c in enumerate(ch)})
     for r in runs:
         sfx = f"/run{r.index}" if multi else ""
         c = r.cols
-        add(f"/pose/estimate{sfx}", "foxglove.PoseInFrame", c["t_s"],
-            lambda i, ns, c=c: _pose_msg(ns, c["x_mm"][i], c["y_mm"][i], c["theta_rad"][i])
-            if np.isfinite(c["x_mm"][i]) and np.isfinite(c["y_mm"][i]) else None)
+        add(
+            f"/pose/estimate{sfx}",
+            "foxglove.PoseInFrame",
+            c["t_s"],
+            lambda i, ns, c=c: (
+                _pose_msg(ns, c["x_mm"][i], c["y_mm"][i], c["theta_rad"][i])
+                if np.isfinite(c["x_mm"][i]) and np.isfinite(c["y_mm"][i])
+                else None
+            ),
+        )
         if r.err is not None:
-            add(f"/error{sfx}", "magpipe.PoseError", c["t_s"],
-                lambda i, ns, c=c, e=r.err: {"err_x_um": _f(e["x"][i]), "err_y_um": _f(e["y"][i]),
-                                             "err_theta_urad": _f(e["theta"][i]),
-                                             "valid": bool(c["valid"][i])})
-        add(f"/residual{sfx}", "magpipe.Residual", c["t_s"],
-            lambda i, ns, c=c: {"residual_rms_v": _f(c["residual_rms_v"][i]),
-                                "nis": _f(c["nis"][i]), "iterations": int(c["iterations"][i])})
+            add(
+                f"/error{sfx}",
+                "magpipe.PoseError",
+                c["t_s"],
+                lambda i, ns, c=c, e=r.err: {
+                    "err_x_um": _f(e["x"][i]),
+                    "err_y_um": _f(e["y"][i]),
+                    "err_theta_urad": _f(e["theta"][i]),
+                    "valid": bool(c["valid"][i]),
+                },
+            )
+        add(
+            f"/residual{sfx}",
+            "magpipe.Residual",
+            c["t_s"],
+            lambda i, ns, c=c: {
+                "residual_rms_v": _f(c["residual_rms_v"][i]),
+                "nis": _f(c["nis"][i]),
+                "iterations": int(c["iterations"][i]),
+            },
+        )
     grid = None
     if caltable is not None:
         grid = _read_caltable(caltable)
-    schemas.update({"foxglove.PoseInFrame": POSE_IN_FRAME_SCHEMA, "magpipe.PoseError":
-                    ERROR_SCHEMA, "magpipe.Residual": RESIDUAL_SCHEMA,
-                    "foxglove.Grid": GRID_SCHEMA})
+    schemas.update(
+        {
+            "foxglove.PoseInFrame": POSE_IN_FRAME_SCHEMA,
+            "magpipe.PoseError": ERROR_SCHEMA,
+            "magpipe.Residual": RESIDUAL_SCHEMA,
+            "foxglove.Grid": GRID_SCHEMA,
+        }
+    )
 
     counts = {}
     decimated = any(len(s[3]) < s[5] for s in streams)
@@ -271,16 +355,21 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
 
         def channel(topic, schema, meta=None):
             if schema not in sids:
-                sids[schema] = w.register_schema(name=schema, encoding="jsonschema",
-                                                 data=json.dumps(schemas[schema]).encode())
-            return w.register_channel(topic=topic, message_encoding="json",
-                                      schema_id=sids[schema], metadata=meta or {})
+                sids[schema] = w.register_schema(
+                    name=schema, encoding="jsonschema", data=json.dumps(schemas[schema]).encode()
+                )
+            return w.register_channel(
+                topic=topic, message_encoding="json", schema_id=sids[schema], metadata=meta or {}
+            )
 
         ids = [channel(s[0], s[1]) for s in streams]
         # interleave every stream in log-time order
         all_ns = np.concatenate([s[2] for s in streams]) if streams else np.zeros(0, np.int64)
-        which = np.concatenate([np.full(len(s[2]), k) for k, s in enumerate(streams)]) \
-            if streams else np.zeros(0, int)
+        which = (
+            np.concatenate([np.full(len(s[2]), k) for k, s in enumerate(streams)])
+            if streams
+            else np.zeros(0, int)
+        )
         pos = np.concatenate([np.arange(len(s[2])) for s in streams]) if streams else which
         for j in np.argsort(all_ns, kind="stable"):
             k, p = int(which[j]), int(pos[j])
@@ -289,30 +378,46 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
             if msg is None:
                 continue
             t = int(ns[p])
-            w.add_message(channel_id=ids[k], log_time=t, publish_time=t, sequence=p,
-                          data=json.dumps(msg, separators=(",", ":")).encode())
+            w.add_message(
+                channel_id=ids[k],
+                log_time=t,
+                publish_time=t,
+                sequence=p,
+                data=json.dumps(msg, separators=(",", ":")).encode(),
+            )
             counts[topic] = counts.get(topic, 0) + 1
         if grid is not None:
             t = int(all_ns.min()) if all_ns.size else 0
             gid = channel("/caltable", "foxglove.Grid", {"source": str(caltable)})
-            w.add_message(channel_id=gid, log_time=t, publish_time=t, sequence=0,
-                          data=json.dumps(_grid_msg(t, *grid)).encode())
+            w.add_message(
+                channel_id=gid,
+                log_time=t,
+                publish_time=t,
+                sequence=0,
+                data=json.dumps(_grid_msg(t, *grid)).encode(),
+            )
             counts["/caltable"] = 1
         rates = {s[0]: s[6] for s in streams}
-        w.add_metadata("magpipe", {
-            "format": "magpipe.report-mcap/1",
-            "decimated": "true" if decimated else "false",
-            "max_rate_hz": "none" if max_rate_hz is None else f"{max_rate_hz:g}",
-            "source_rate_hz": json.dumps({k: (None if v is None else round(v, 6))
-                                          for k, v in rates.items()}),
-            "samples": json.dumps({s[0]: s[5] for s in streams}),
-            "messages": json.dumps(counts),
-            "note": ("decimated for viewing: the first sample of each 1/max_rate_hz interval; "
-                     "the report Parquet keeps every sample") if decimated else
-                    "every sample",
-            "runs": json.dumps([{"run": r.index, "label": r.label, "trajectory": r.path}
-                                for r in runs]),
-            "frame_id": FRAME_ID,
-        })
+        w.add_metadata(
+            "magpipe",
+            {
+                "format": "magpipe.report-mcap/1",
+                "decimated": "true" if decimated else "false",
+                "max_rate_hz": "none" if max_rate_hz is None else f"{max_rate_hz:g}",
+                "source_rate_hz": json.dumps(
+                    {k: (None if v is None else round(v, 6)) for k, v in rates.items()}
+                ),
+                "samples": json.dumps({s[0]: s[5] for s in streams}),
+                "messages": json.dumps(counts),
+                "note": (
+                    "decimated for viewing: the first sample of each 1/max_rate_hz interval; "
+                    "the report Parquet keeps every sample"
+                )
+                if decimated
+                else "every sample",
+                "runs": json.dumps([{"run": r.index, "label": r.label, "trajectory": r.path} for r in runs]),
+                "frame_id": FRAME_ID,
+            },
+        )
         w.finish()
     return {"messages": counts, "decimated": decimated, "source_rate_hz": rates}

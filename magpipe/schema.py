@@ -52,8 +52,9 @@ def read_json(path, name):
     except UnicodeDecodeError:
         raise FormatError("not a UTF-8 JSON file", path=path) from None
     except json.JSONDecodeError as exc:
-        raise FormatError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})",
-                          path=path) from None
+        raise FormatError(
+            f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", path=path
+        ) from None
     except IsADirectoryError:
         raise FormatError("is a folder, expected a JSON file", path=path) from None
     except RecursionError:

@@ -73,9 +73,12 @@ class StuckScreen:
 
     def warnings(self):
         """One line per channel that was excluded."""
-        return [f"channel {ch} is stuck at {self.value[i]:.6g} V (a dead or saturated sensor): "
-                f"{self.excluded[i]} readings from t = {self.first_t[i]:.6g} s excluded"
-                for i, ch in enumerate(self.channels) if self.excluded[i]]
+        return [
+            f"channel {ch} is stuck at {self.value[i]:.6g} V (a dead or saturated sensor): "
+            f"{self.excluded[i]} readings from t = {self.first_t[i]:.6g} s excluded"
+            for i, ch in enumerate(self.channels)
+            if self.excluded[i]
+        ]
 
 
 def _segments(mask):

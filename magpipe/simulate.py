@@ -50,8 +50,10 @@ class SimResult:
     field: str
 
     def summary(self):
-        return (f"simulated {self.samples} samples ({self.duration_s:g} s) of the "
-                f"{self.field} field -> {self.output}")
+        return (
+            f"simulated {self.samples} samples ({self.duration_s:g} s) of the "
+            f"{self.field} field -> {self.output}"
+        )
 
 
 def default_truth_model(layout, basis="separable", harmonics=(1, 5), amplitude_v=0.4, seed=0):
@@ -79,9 +81,15 @@ def default_truth_model(layout, basis="separable", harmonics=(1, 5), amplitude_v
                 if m and n:
                     v = 0.3 * amplitude_v / (m * n) * (1 if (sx + sy + j) % 2 else 0.5)
                 coef[si, j, t] = v * (1 + 0.05 * rng.standard_normal()) if v else 0.0
-    return FieldModel(layout=layout, basis=basis, harmonics=tuple(sorted(harmonics)), coef=coef,
-                      offset_v=np.zeros(len(layout.channels)),
-                      noise_v=np.full(len(layout.channels), 1e-3), gap_mm=layout.gap_mm)
+    return FieldModel(
+        layout=layout,
+        basis=basis,
+        harmonics=tuple(sorted(harmonics)),
+        coef=coef,
+        offset_v=np.zeros(len(layout.channels)),
+        noise_v=np.full(len(layout.channels), 1e-3),
+        gap_mm=layout.gap_mm,
+    )
 
 
 class _FourierSource:
@@ -143,10 +151,26 @@ def _readings(source, layout, poses, drawn):
     return out * drawn["gain"] + drawn["offset_v"]
 
 
-def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=10.0, seed=1,
-             field="fourier", basis="separable", harmonics=(1, 5), amplitude_v=0.4,
-             imperfections=None, halbach=None, truth_model=None, field_seed=0, sensor_seed=0,
-             gap_mm=None, batch_samples=500_000):
+def simulate(
+    layout,
+    output,
+    *,
+    trajectory="zigzag",
+    rate_hz=800.0,
+    duration_s=10.0,
+    seed=1,
+    field="fourier",
+    basis="separable",
+    harmonics=(1, 5),
+    amplitude_v=0.4,
+    imperfections=None,
+    halbach=None,
+    truth_model=None,
+    field_seed=0,
+    sensor_seed=0,
+    gap_mm=None,
+    batch_samples=500_000,
+):
     """Simulate a Hall log and write it to ``output``; return a :class:`SimResult`.
 
     Parameters
@@ -181,9 +205,15 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
     rng = np.random.default_rng(seed)
     # the sensors' imperfections belong to the hardware, not to the run: their own seed
     drawn = _draw(np.random.default_rng(sensor_seed), layout, imp)
-    meta = {"simulation": {"field": field, "seed": seed, "sensor_seed": sensor_seed,
-                           "imperfections": asdict(imp),
-                           "drawn": {k: np.asarray(v).tolist() for k, v in drawn.items()}}}
+    meta = {
+        "simulation": {
+            "field": field,
+            "seed": seed,
+            "sensor_seed": sensor_seed,
+            "imperfections": asdict(imp),
+            "drawn": {k: np.asarray(v).tolist() for k, v in drawn.items()},
+        }
+    }
     if field == "fourier":
         truth = truth_model or default_truth_model(layout, basis, harmonics, amplitude_v, field_seed)
         truth = replace(truth, noise_v=np.full(len(layout.channels), max(imp.noise_v, 1e-9)))
@@ -196,16 +226,16 @@ def simulate(layout, output, *, trajectory="zigzag", rate_hz=800.0, duration_s=1
 
         cfg = halbach or HalbachConfig(gap_mm=layout.gap_mm if gap_mm is None else gap_mm)
         if gap_mm is not None and abs(float(gap_mm) - cfg.gap_mm) > 1e-12:
-            raise InputError(f"gap_mm {gap_mm} differs from the Halbach config's gap_mm "
-                             f"{cfg.gap_mm}; give one of them")
+            raise InputError(
+                f"gap_mm {gap_mm} differs from the Halbach config's gap_mm {cfg.gap_mm}; give one of them"
+            )
         z_mm = cfg.gap_mm
         source = _HalbachSource(HalbachField(cfg), layout)
         meta["simulation"]["halbach"] = asdict(cfg)
     if str(trajectory) in _profile_names():
         n = int(round(duration_s * rate_hz))
         t_all = None
-        meta["simulation"].update(trajectory=str(trajectory), rate_hz=rate_hz,
-                                  duration_s=duration_s)
+        meta["simulation"].update(trajectory=str(trajectory), rate_hz=rate_hz, duration_s=duration_s)
     else:
         t_all, poses_all = read_trajectory_file(trajectory)
         n = len(t_all)

@@ -46,9 +46,11 @@ def _approach(t, duration, start, poses):
     """From the origin to the profile's first pose in the first tenth of the run, then the profile."""
     u = _smoothstep(t / (0.1 * duration))
     x, y, th = poses
-    return (np.where(t < 0.1 * duration, u * start[0], x),
-            np.where(t < 0.1 * duration, u * start[1], y),
-            np.where(t < 0.1 * duration, u * start[2], th))
+    return (
+        np.where(t < 0.1 * duration, u * start[0], x),
+        np.where(t < 0.1 * duration, u * start[1], y),
+        np.where(t < 0.1 * duration, u * start[2], th),
+    )
 
 
 def circle(t, duration, pitch, rate):
@@ -57,8 +59,7 @@ def circle(t, duration, pitch, rate):
     tc = np.maximum(t - 0.1 * duration, 0.0)
     w = 2 * np.pi * 2 / (0.9 * duration)
     r = 0.5 * pitch
-    poses = (pitch + r * np.cos(w * tc), pitch + r * np.sin(w * tc),
-             np.deg2rad(5.0) * np.sin(0.5 * w * tc))
+    poses = (pitch + r * np.cos(w * tc), pitch + r * np.sin(w * tc), np.deg2rad(5.0) * np.sin(0.5 * w * tc))
     return _approach(t, duration, (pitch + r, pitch, 0.0), poses)
 
 
@@ -77,8 +78,11 @@ def rotation(t, duration, pitch, rate):
     tc = np.maximum(t - 0.1 * duration, 0.0)
     u = tc / (0.9 * duration)
     th = np.deg2rad(16.0) * np.sin(2 * np.pi * u)
-    poses = (pitch + 0.3 * pitch * np.sin(2 * np.pi * 3 * u),
-             pitch + 0.2 * pitch * np.sin(2 * np.pi * 2 * u), th)
+    poses = (
+        pitch + 0.3 * pitch * np.sin(2 * np.pi * 3 * u),
+        pitch + 0.2 * pitch * np.sin(2 * np.pi * 2 * u),
+        th,
+    )
     return _approach(t, duration, (pitch, pitch, 0.0), poses)
 
 
@@ -107,10 +111,8 @@ TRAJECTORIES = {f.__name__: f for f in (zigzag, steps, circle, fast, rotation, r
 def trajectory_poses(name, t_s, duration_s, pitch_mm, rate_hz):
     """Poses (N, 3) of a named profile at times t_s."""
     if name not in TRAJECTORIES:
-        raise InputError(f"trajectory must be one of {', '.join(TRAJECTORIES)} or a file; "
-                         f"got {name!r}")
-    x, y, th = TRAJECTORIES[name](np.asarray(t_s, float), float(duration_s), float(pitch_mm),
-                                  float(rate_hz))
+        raise InputError(f"trajectory must be one of {', '.join(TRAJECTORIES)} or a file; got {name!r}")
+    x, y, th = TRAJECTORIES[name](np.asarray(t_s, float), float(duration_s), float(pitch_mm), float(rate_hz))
     return np.stack([x, y, th], axis=1)
 
 
@@ -127,8 +129,7 @@ def read_trajectory_file(path):
     except FileNotFoundError:
         raise InputError("no such file", path=path) from None
     except Exception as exc:  # pandas raises many types for unreadable files
-        raise InputError(f"not a readable trajectory table ({type(exc).__name__})",
-                         path=path) from None
+        raise InputError(f"not a readable trajectory table ({type(exc).__name__})", path=path) from None
     for col in ("t_s", "x_mm", "y_mm"):
         if col not in df.columns:
             raise InputError(f"missing column {col}", path=path, column=col)
@@ -138,13 +139,18 @@ def read_trajectory_file(path):
         v = pd.to_numeric(df[col], errors="coerce").to_numpy(float)
         bad = np.flatnonzero(~np.isfinite(v))
         if bad.size:
-            raise InputError(f"expected a number; got {df[col].iloc[bad[0]]!r}", path=path,
-                             row=int(bad[0]) + 1, column=col)
+            raise InputError(
+                f"expected a number; got {df[col].iloc[bad[0]]!r}", path=path, row=int(bad[0]) + 1, column=col
+            )
         out[col] = v
     d = np.diff(out["t_s"])
     if np.any(d <= 0):
         i = int(np.flatnonzero(d <= 0)[0]) + 1
-        raise InputError(f"t_s must increase; got {out['t_s'][i]!r} after {out['t_s'][i - 1]!r}",
-                         path=path, row=i + 1, column="t_s")
+        raise InputError(
+            f"t_s must increase; got {out['t_s'][i]!r} after {out['t_s'][i - 1]!r}",
+            path=path,
+            row=i + 1,
+            column="t_s",
+        )
     th = out.get("theta_rad", np.zeros_like(out["t_s"]))
     return out["t_s"], np.stack([out["x_mm"], out["y_mm"], th], axis=1)

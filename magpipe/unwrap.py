@@ -54,8 +54,10 @@ class UnwrapResult:
     source: str
 
     def summary(self):
-        return (f"unwrapped {self.samples} samples from {self.source}: "
-                f"{self.ambiguous_x} ambiguous jumps in x, {self.ambiguous_y} in y -> {self.output}")
+        return (
+            f"unwrapped {self.samples} samples from {self.source}: "
+            f"{self.ambiguous_x} ambiguous jumps in x, {self.ambiguous_y} in y -> {self.output}"
+        )
 
 
 def _read_any(path):
@@ -79,8 +81,7 @@ def _read_any(path):
     return ({c: np.concatenate([b[c] for b in parts]) for c in names} if parts else {}), meta
 
 
-def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None,
-           ambiguous_rad=0.9 * np.pi):
+def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None, ambiguous_rad=0.9 * np.pi):
     """Count periods in a trajectory of within-pitch phases or positions; write absolute x, y.
 
     Reads ``phase_x_rad, phase_y_rad`` (phase 0 at the zero) or wrapped ``x_mm, y_mm``;
@@ -104,13 +105,14 @@ def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None,
         ph = {a: np.asarray(cols[f"phase_{a}_rad"], float) for a in "xy"}
         source = "phase_x_rad, phase_y_rad"
     elif "x_mm" in cols and "y_mm" in cols:
-        ph = {"x": TWO_PI * (np.asarray(cols["x_mm"], float) - zx) / pitch,
-              "y": TWO_PI * (np.asarray(cols["y_mm"], float) - zy) / pitch}
+        ph = {
+            "x": TWO_PI * (np.asarray(cols["x_mm"], float) - zx) / pitch,
+            "y": TWO_PI * (np.asarray(cols["y_mm"], float) - zy) / pitch,
+        }
         source = "wrapped x_mm, y_mm"
     else:
         raise InputError("expected columns phase_x_rad, phase_y_rad or x_mm, y_mm", path=path)
-    out = {k: np.asarray(v) for k, v in cols.items()
-           if np.asarray(v).dtype.kind in "fiub"}
+    out = {k: np.asarray(v) for k, v in cols.items() if np.asarray(v).dtype.kind in "fiub"}
     counts = {}
     for a, z in (("x", zx), ("y", zy)):
         cont, periods, amb = unwrap_phase(ph[a], ambiguous_rad)
@@ -120,9 +122,18 @@ def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None,
         counts[a] = int(amb.sum())
     if "t_s" not in out:
         raise InputError("missing column t_s", path=path, column="t_s")
-    new_meta = {**meta, "format": meta.get("format", "magpipe.trajectory/1"),
-                "unwrap": {"source": source, "pitch_mm": pitch, "zero_mm": [zx, zy],
-                           "ambiguous_rad": ambiguous_rad, "ambiguous_x": counts["x"],
-                           "ambiguous_y": counts["y"], "input": str(path)}}
+    new_meta = {
+        **meta,
+        "format": meta.get("format", "magpipe.trajectory/1"),
+        "unwrap": {
+            "source": source,
+            "pitch_mm": pitch,
+            "zero_mm": [zx, zy],
+            "ambiguous_rad": ambiguous_rad,
+            "ambiguous_x": counts["x"],
+            "ambiguous_y": counts["y"],
+            "input": str(path),
+        },
+    }
     write_table(output, out, new_meta)
     return UnwrapResult(str(output), len(out["t_s"]), counts["x"], counts["y"], source)

@@ -77,8 +77,7 @@ def test_table_removes_an_injected_error_on_another_run(sims):
     st = SolverSettings(dof=3)
     tr_cal = estimate_log(cal, model, "nls", st)
     x0, y0 = test.reference["x_mm"][0], test.reference["y_mm"][0]
-    tr_test = estimate_log(test, model, "nls",
-                           SolverSettings(dof=3, start_x_mm=x0, start_y_mm=y0))
+    tr_test = estimate_log(test, model, "nls", SolverSettings(dof=3, start_x_mm=x0, start_y_mm=y0))
     table = build_lut(_distort(tr_cal), cal, cell_mm=2.0)
     assert table.quantities == ("x", "y", "theta")
     noise = _rmse(tr_test, test)
@@ -99,17 +98,30 @@ def test_estimate_with_caltable_end_to_end(sims, tmp_path):
     d = sims["dir"]
     cal = read_log(d / "r0.parquet")
     fit_log(cal, harmonics=(1,)).model.save(tmp_path / "m1.json")
-    estimate(d / "r0.parquet", tmp_path / "m1.json", tmp_path / "r0_traj.parquet", "nls",
-             SolverSettings(dof=2))
-    res = calibrate(tmp_path / "r0_traj.parquet", d / "r0.parquet", tmp_path / "cal.parquet",
-                    cell_mm=1.0, periodic=True, fill="nearest")
+    estimate(
+        d / "r0.parquet", tmp_path / "m1.json", tmp_path / "r0_traj.parquet", "nls", SolverSettings(dof=2)
+    )
+    res = calibrate(
+        tmp_path / "r0_traj.parquet",
+        d / "r0.parquet",
+        tmp_path / "cal.parquet",
+        cell_mm=1.0,
+        periodic=True,
+        fill="nearest",
+    )
     assert "folded into one pitch" in res.summary()
     test = read_log(d / "l0.parquet")
     x0, y0 = test.reference["x_mm"][0], test.reference["y_mm"][0]
     st = SolverSettings(dof=2, start_x_mm=x0, start_y_mm=y0)
     estimate(d / "l0.parquet", tmp_path / "m1.json", tmp_path / "a.parquet", "nls", st)
-    r = estimate(d / "l0.parquet", tmp_path / "m1.json", tmp_path / "b.parquet", "nls", st,
-                 caltable=tmp_path / "cal.parquet")
+    r = estimate(
+        d / "l0.parquet",
+        tmp_path / "m1.json",
+        tmp_path / "b.parquet",
+        "nls",
+        st,
+        caltable=tmp_path / "cal.parquet",
+    )
     assert r.valid == r.samples
     cols = ["x_mm", "y_mm", "valid", "flags"]
     a, _ = read_columns(tmp_path / "a.parquet", cols)
@@ -141,16 +153,26 @@ def _hand_made(n=4000, seed=0, dof=2, fingerprint="f" * 16):
     t = np.arange(n) / RATE
     xe, ye = rng.uniform(0, 10, n), rng.uniform(0, 6, n)
     the = rng.normal(0, 0.01, n)
-    ex, ey, eth = 0.01 * xe + rng.normal(0, 1e-3, n), -0.02 + rng.normal(0, 1e-3, n), \
-        rng.normal(0, 1e-4, n)
+    ex, ey, eth = 0.01 * xe + rng.normal(0, 1e-3, n), -0.02 + rng.normal(0, 1e-3, n), rng.normal(0, 1e-4, n)
     xr, yr, thr = xe + ex, ye + ey, the + eth
-    cols = {"t_s": t, "x_mm": xe, "y_mm": ye, "theta_rad": the,
-            "periods_x": np.zeros(n, np.int64), "periods_y": np.zeros(n, np.int64),
-            "valid": np.ones(n, bool), "flags": np.zeros(n, np.int64)}
-    meta = {"format": "magpipe.trajectory/1", "solver": "nls", "settings": {"dof": dof},
-            "model": {"fingerprint": fingerprint}, "layout": lay.to_dict()}
-    log = Log(t, np.zeros((n, len(lay.channels))), lay,
-              {"x_mm": xr, "y_mm": yr, "theta_rad": thr})
+    cols = {
+        "t_s": t,
+        "x_mm": xe,
+        "y_mm": ye,
+        "theta_rad": the,
+        "periods_x": np.zeros(n, np.int64),
+        "periods_y": np.zeros(n, np.int64),
+        "valid": np.ones(n, bool),
+        "flags": np.zeros(n, np.int64),
+    }
+    meta = {
+        "format": "magpipe.trajectory/1",
+        "solver": "nls",
+        "settings": {"dof": dof},
+        "model": {"fingerprint": fingerprint},
+        "layout": lay.to_dict(),
+    }
+    log = Log(t, np.zeros((n, len(lay.channels))), lay, {"x_mm": xr, "y_mm": yr, "theta_rad": thr})
     return Trajectory(cols, meta), log
 
 
@@ -160,10 +182,14 @@ def test_cell_statistics_match_a_direct_computation(monkeypatch):
     tab = build_lut(tr, log, cell_mm=2.0, min_count=3)
     assert tab.shape == (5, 3)
     assert np.allclose(tab.origin_mm, [0.0, 0.0])
-    df = pd.DataFrame({"ix": np.floor(tr["x_mm"] / 2).astype(int),
-                       "iy": np.floor(tr["y_mm"] / 2).astype(int),
-                       "ex": log.reference["x_mm"] - tr["x_mm"],
-                       "eth": log.reference["theta_rad"] - tr["theta_rad"]})
+    df = pd.DataFrame(
+        {
+            "ix": np.floor(tr["x_mm"] / 2).astype(int),
+            "iy": np.floor(tr["y_mm"] / 2).astype(int),
+            "ex": log.reference["x_mm"] - tr["x_mm"],
+            "eth": log.reference["theta_rad"] - tr["theta_rad"],
+        }
+    )
     g = df.groupby(["ix", "iy"])
     for (i, j), row in g.agg(["mean", "std", "count"]).iterrows():
         assert tab.count[i, j] == row[("ex", "count")]
@@ -179,13 +205,19 @@ def test_table_file_round_trip_and_columns(tmp_path):
     tab.save(tmp_path / "cal.parquet")
     meta = read_meta(tmp_path / "cal.parquet")
     assert meta["format"] == "magpipe.caltable/1"
-    assert meta["grid"] == {**meta["grid"], "origin_mm": [0.0, 0.0], "step_mm": [2.0, 2.0],
-                            "shape": [5, 3], "periodic": False}
+    assert meta["grid"] == {
+        **meta["grid"],
+        "origin_mm": [0.0, 0.0],
+        "step_mm": [2.0, 2.0],
+        "shape": [5, 3],
+        "periodic": False,
+    }
     assert meta["built_from"]["model_fingerprint"] == "f" * 16
     assert meta["outside"] == "invalid" and meta["fill"] == "none"
-    cols, _ = read_columns(tmp_path / "cal.parquet",
-                           ["ix", "iy", "x_mm", "y_mm", "err_x_um", "err_y_um", "count",
-                            "std_x_um", "std_y_um", "filled"])
+    cols, _ = read_columns(
+        tmp_path / "cal.parquet",
+        ["ix", "iy", "x_mm", "y_mm", "err_x_um", "err_y_um", "count", "std_x_um", "std_y_um", "filled"],
+    )
     assert np.allclose(cols["x_mm"], 1.0 + 2.0 * cols["ix"])
     back = load_caltable(tmp_path / "cal.parquet")
     assert np.array_equal(back.count, tab.count)
@@ -208,18 +240,32 @@ def test_fill_rules():
     neighbours = [near.err["x"][i, j] for i, j in ((1, 1), (3, 1), (2, 0), (2, 2))]
     assert near.err["x"][2, 1] in neighbours
     # with fill none, a sample whose interpolation touches the empty cell is outside
-    c = none.apply_columns({"x_mm": np.array([5.0, 9.0]), "y_mm": np.array([3.0, 5.0]),
-                            "valid": np.array([True, True]), "flags": np.zeros(2, np.int64)})
+    c = none.apply_columns(
+        {
+            "x_mm": np.array([5.0, 9.0]),
+            "y_mm": np.array([3.0, 5.0]),
+            "valid": np.array([True, True]),
+            "flags": np.zeros(2, np.int64),
+        }
+    )
     assert c["valid"].tolist() == [False, True]
     assert (c["flags"] & F_OUTSIDE_TABLE).tolist() == [F_OUTSIDE_TABLE, 0]
 
 
 def _flat_table(outside="invalid"):
     err = {"x": np.full((2, 2), 0.01), "y": np.array([[0.0, 0.0], [0.02, 0.02]])}
-    return CalTable(origin_mm=np.array([0.0, 0.0]), step_mm=np.array([1.0, 1.0]),
-                    periodic=False, pitch_mm=50.8, err=err,
-                    std={q: np.zeros((2, 2)) for q in err}, count=np.full((2, 2), 9),
-                    filled=np.zeros((2, 2), bool), meta={}, outside=outside)
+    return CalTable(
+        origin_mm=np.array([0.0, 0.0]),
+        step_mm=np.array([1.0, 1.0]),
+        periodic=False,
+        pitch_mm=50.8,
+        err=err,
+        std={q: np.zeros((2, 2)) for q in err},
+        count=np.full((2, 2), 9),
+        filled=np.zeros((2, 2), bool),
+        meta={},
+        outside=outside,
+    )
 
 
 def test_bilinear_inside_and_the_outside_policy():
@@ -247,13 +293,24 @@ def test_periodic_table_folds_positions():
     near, _ = tab.correction(np.array([3.3, 3.3 + 50.8, 3.3 - 2 * 50.8]), np.full(3, 2.2))
     assert np.allclose(near[0], near[1]) and np.allclose(near[0], near[2])
     # periods are recounted from the corrected position
-    cols = {"x_mm": np.array([50.8 - 1e-3]), "y_mm": np.array([1.0]),
-            "periods_x": np.array([0]), "periods_y": np.array([0]),
-            "valid": np.array([True]), "flags": np.array([0])}
-    big = CalTable(origin_mm=np.zeros(2), step_mm=np.full(2, 50.8 / 4), periodic=True,
-                   pitch_mm=50.8, err={"x": np.full((4, 4), 0.01), "y": np.zeros((4, 4))},
-                   std={"x": np.zeros((4, 4)), "y": np.zeros((4, 4))},
-                   count=np.full((4, 4), 9), filled=np.zeros((4, 4), bool))
+    cols = {
+        "x_mm": np.array([50.8 - 1e-3]),
+        "y_mm": np.array([1.0]),
+        "periods_x": np.array([0]),
+        "periods_y": np.array([0]),
+        "valid": np.array([True]),
+        "flags": np.array([0]),
+    }
+    big = CalTable(
+        origin_mm=np.zeros(2),
+        step_mm=np.full(2, 50.8 / 4),
+        periodic=True,
+        pitch_mm=50.8,
+        err={"x": np.full((4, 4), 0.01), "y": np.zeros((4, 4))},
+        std={"x": np.zeros((4, 4)), "y": np.zeros((4, 4))},
+        count=np.full((4, 4), 9),
+        filled=np.zeros((4, 4), bool),
+    )
     out = big.apply_columns(cols)
     assert out["periods_x"][0] == 1 and out["valid"][0]
 

@@ -14,6 +14,7 @@ from magpipe.cli import main
 def run():
     def _run(*args):
         return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
     return _run
 
 
@@ -26,9 +27,11 @@ def test_every_command_has_help(run):
 
 
 def test_help_is_fast_and_imports_nothing_heavy():
-    code = ("import sys, magpipe.cli; "
-            "print(sorted(m for m in ('numpy', 'scipy', 'pyarrow', 'pandas', 'numba') "
-            "if m in sys.modules))")
+    code = (
+        "import sys, magpipe.cli; "
+        "print(sorted(m for m in ('numpy', 'scipy', 'pyarrow', 'pandas', 'numba') "
+        "if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 

@@ -21,8 +21,7 @@ TRAJ_COLS = ["t_s", "x_mm", "y_mm", "theta_rad", "periods_x", "periods_y", "vali
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli_calibrate")
     simulate("kawato3", d / "log.parquet", trajectory="raster", duration_s=60.0, seed=3)
-    simulate("kawato3", d / "other_rate.parquet", trajectory="raster", duration_s=1.0,
-             rate_hz=500.0, seed=3)
+    simulate("kawato3", d / "other_rate.parquet", trajectory="raster", duration_s=1.0, rate_hz=500.0, seed=3)
     fit(d / "log.parquet", d / "m.json")
     fit(d / "log.parquet", d / "m13.json", harmonics=(1, 3))
     st = SolverSettings(dof=3)
@@ -37,8 +36,17 @@ def _run(*args):
 
 def _table(files, tmp_path, *extra):
     out = tmp_path / "cal.parquet"
-    r = _run("calibrate", files / "traj.parquet", "--reference", files / "log.parquet",
-             "--cell-mm", "4", *extra, "-o", out)
+    r = _run(
+        "calibrate",
+        files / "traj.parquet",
+        "--reference",
+        files / "log.parquet",
+        "--cell-mm",
+        "4",
+        *extra,
+        "-o",
+        out,
+    )
     assert r.exit_code == 0, r.output
     return out
 
@@ -52,19 +60,32 @@ def test_help(cmd):
 
 
 def test_calibrate_and_apply_happy_path(files, tmp_path):
-    r = _run("calibrate", files / "traj.parquet", "--reference", files / "log.parquet",
-             "--cell-mm", "4", "-o", tmp_path / "cal.parquet")
+    r = _run(
+        "calibrate",
+        files / "traj.parquet",
+        "--reference",
+        files / "log.parquet",
+        "--cell-mm",
+        "4",
+        "-o",
+        tmp_path / "cal.parquet",
+    )
     assert r.exit_code == 0, r.output
     assert r.output.startswith("lut: 27 x 27 cells of 4 mm, 48000 valid samples")
     assert f"-> {tmp_path / 'cal.parquet'}" in r.output
     meta = read_meta(tmp_path / "cal.parquet")
     assert meta["format"] == "magpipe.caltable/1"
     assert meta["quantities"] == ["x", "y", "theta"]
-    assert meta["built_from"]["model_fingerprint"] == model_fingerprint(
-        load_model(files / "m.json"))
+    assert meta["built_from"]["model_fingerprint"] == model_fingerprint(load_model(files / "m.json"))
     assert meta["built_from"]["solver"] == "nls" and meta["built_from"]["dof"] == 3
-    r = _run("apply-cal", files / "traj.parquet", "--caltable", tmp_path / "cal.parquet",
-             "-o", tmp_path / "out.parquet")
+    r = _run(
+        "apply-cal",
+        files / "traj.parquet",
+        "--caltable",
+        tmp_path / "cal.parquet",
+        "-o",
+        tmp_path / "out.parquet",
+    )
     assert r.exit_code == 0, r.output
     assert r.output.startswith("applied the table to 48000 samples: ")
     a, _ = read_columns(files / "traj.parquet", TRAJ_COLS)
@@ -85,9 +106,11 @@ def test_refuses_a_trajectory_of_another_model(files, tmp_path):
     assert r.exit_code == 1
     fp = model_fingerprint(load_model(files / "m.json"))
     fp13 = model_fingerprint(load_model(files / "m13.json"))
-    assert r.output == (f"Error: {cal}: the table was built for model {fp} "
-                        f"({files / 'm.json'}); trajectory {files / 'traj13.parquet'} uses "
-                        f"model {fp13}: build a table for this model, or pass --force\n")
+    assert r.output == (
+        f"Error: {cal}: the table was built for model {fp} "
+        f"({files / 'm.json'}); trajectory {files / 'traj13.parquet'} uses "
+        f"model {fp13}: build a table for this model, or pass --force\n"
+    )
     assert not out.exists()
     r = _run("apply-cal", files / "traj13.parquet", "--caltable", cal, "--force", "-o", out)
     assert r.exit_code == 0, r.output
@@ -96,10 +119,13 @@ def test_refuses_a_trajectory_of_another_model(files, tmp_path):
 
 def test_refuses_a_trajectory_already_corrected(files, tmp_path):
     cal = _table(files, tmp_path)
-    assert _run("apply-cal", files / "traj.parquet", "--caltable", cal, "-o",
-                tmp_path / "once.parquet").exit_code == 0
-    r = _run("apply-cal", tmp_path / "once.parquet", "--caltable", cal, "-o",
-             tmp_path / "twice.parquet")
+    assert (
+        _run(
+            "apply-cal", files / "traj.parquet", "--caltable", cal, "-o", tmp_path / "once.parquet"
+        ).exit_code
+        == 0
+    )
+    r = _run("apply-cal", tmp_path / "once.parquet", "--caltable", cal, "-o", tmp_path / "twice.parquet")
     assert r.exit_code == 1
     assert "is already corrected by" in r.output
     assert not (tmp_path / "twice.parquet").exists()
@@ -123,16 +149,27 @@ def test_outside_policy(files, tmp_path):
     assert not out["valid"].any()
     assert np.all(out["flags"] & 64)
     assert np.array_equal(out["x_mm"], cols["x_mm"])  # not corrected, not extrapolated
-    r = _run("apply-cal", far, "--caltable", cal, "--outside", "clamp",
-             "-o", tmp_path / "clamp.parquet")
+    r = _run("apply-cal", far, "--caltable", cal, "--outside", "clamp", "-o", tmp_path / "clamp.parquet")
     assert r.exit_code == 0, r.output
     out, _ = read_columns(tmp_path / "clamp.parquet", TRAJ_COLS)
     assert np.array_equal(out["valid"], cols["valid"])
     assert np.all(out["flags"] & 64)
     # the table's own policy is the default
     cal2 = tmp_path / "cal_clamp.parquet"
-    r = _run("calibrate", files / "traj.parquet", "--reference", files / "log.parquet",
-             "--cell-mm", "4", "--outside", "clamp", "--fill", "nearest", "-o", cal2)
+    r = _run(
+        "calibrate",
+        files / "traj.parquet",
+        "--reference",
+        files / "log.parquet",
+        "--cell-mm",
+        "4",
+        "--outside",
+        "clamp",
+        "--fill",
+        "nearest",
+        "-o",
+        cal2,
+    )
     assert r.exit_code == 0
     r = _run("apply-cal", far, "--caltable", cal2, "-o", tmp_path / "c2.parquet")
     assert "0 marked invalid" in r.output
@@ -143,9 +180,11 @@ def test_errors_leave_no_output(files, tmp_path):
     traj, log = files / "traj.parquet", files / "log.parquet"
     r = _run("calibrate", traj, "--reference", files / "other_rate.parquet", "-o", out)
     assert r.exit_code == 1
-    assert r.output == (f"Error: {traj} row 2, column t_s: no reference sample at t_s = 0.00125 "
-                        f"in {files / 'other_rate.parquet'}; calibrate needs the log the "
-                        "trajectory was estimated from\n")
+    assert r.output == (
+        f"Error: {traj} row 2, column t_s: no reference sample at t_s = 0.00125 "
+        f"in {files / 'other_rate.parquet'}; calibrate needs the log the "
+        "trajectory was estimated from\n"
+    )
     assert not out.exists()
     r = _run("calibrate", "--reference", log, "-o", out)
     assert r.exit_code == 2 and "calibrate --kind lut needs TRAJ" in r.output
@@ -158,8 +197,20 @@ def test_errors_leave_no_output(files, tmp_path):
     r = _run("calibrate", traj, "--reference", log, "--cell-mm", "-1", "-o", out)
     assert r.exit_code == 1
     assert r.output == "Error: cell size must be a positive number of mm; got -1.0\n"
-    r = _run("calibrate", traj, "--reference", log, "--smooth", "x", "--kind", "field",
-             "--model", files / "m.json", "-o", out)
+    r = _run(
+        "calibrate",
+        traj,
+        "--reference",
+        log,
+        "--smooth",
+        "x",
+        "--kind",
+        "field",
+        "--model",
+        files / "m.json",
+        "-o",
+        out,
+    )
     assert r.exit_code == 2 and "expected a number or auto" in r.output
     assert not out.exists()
     # a failed apply-cal keeps an older output intact
@@ -174,16 +225,40 @@ def test_errors_leave_no_output(files, tmp_path):
 
 def test_calibrate_field(files, tmp_path):
     out = tmp_path / "m2.json"
-    r = _run("calibrate", files / "traj.parquet", "--reference", files / "log.parquet",
-             "--kind", "field", "--model", files / "m.json", "--map-step-mm", "4",
-             "--smooth", "0.1", "-o", out)
+    r = _run(
+        "calibrate",
+        files / "traj.parquet",
+        "--reference",
+        files / "log.parquet",
+        "--kind",
+        "field",
+        "--model",
+        files / "m.json",
+        "--map-step-mm",
+        "4",
+        "--smooth",
+        "0.1",
+        "-o",
+        out,
+    )
     assert r.exit_code == 0, r.output
     assert "field map: cubic B-spline, step 4 mm" in r.output
     assert "is not used" in r.output
     m = load_model(out)
     assert m.residual_map is not None and m.residual_map.info["smooth"]["A"] == 0.1
-    r = _run("calibrate", "--reference", files / "log.parquet", "--kind", "field",
-             "--model", files / "m.json", "--map-step-mm", "0", "-o", tmp_path / "m3.json")
+    r = _run(
+        "calibrate",
+        "--reference",
+        files / "log.parquet",
+        "--kind",
+        "field",
+        "--model",
+        files / "m.json",
+        "--map-step-mm",
+        "0",
+        "-o",
+        tmp_path / "m3.json",
+    )
     assert r.exit_code == 1
     assert r.output == "Error: map step must be a positive number of mm; got 0.0\n"
     assert not (tmp_path / "m3.json").exists()

@@ -13,8 +13,13 @@ from magpipe.solvers.base import SolverSettings
 
 
 def _errors(tr, lg):
-    return np.column_stack([tr["x_mm"] - lg.reference["x_mm"], tr["y_mm"] - lg.reference["y_mm"],
-                            tr["theta_rad"] - lg.reference["theta_rad"]])
+    return np.column_stack(
+        [
+            tr["x_mm"] - lg.reference["x_mm"],
+            tr["y_mm"] - lg.reference["y_mm"],
+            tr["theta_rad"] - lg.reference["theta_rad"],
+        ]
+    )
 
 
 @pytest.mark.parametrize("solver", ["nls", "glsdc"])
@@ -37,8 +42,7 @@ def test_rmse_at_the_bound_on_a_zigzag(solver, model_path, tmp_path):
     assert tr["periods_x"].max() >= 1
     np.testing.assert_array_equal(tr["periods_x"], np.floor(tr["x_mm"] / 50.8))
     far = np.abs(np.mod(lg.reference["x_mm"], 50.8) - 25.4) < 25.0  # away from a boundary
-    np.testing.assert_array_equal(tr["periods_x"][far],
-                                  np.floor(lg.reference["x_mm"][far] / 50.8))
+    np.testing.assert_array_equal(tr["periods_x"][far], np.floor(lg.reference["x_mm"][far] / 50.8))
 
 
 def test_three_dof_tracks_rotation_of_16_degrees(model_path, tmp_path):
@@ -49,8 +53,9 @@ def test_three_dof_tracks_rotation_of_16_degrees(model_path, tmp_path):
     assert np.rad2deg(np.abs(lg.reference["theta_rad"]).max()) > 15.9
     tr = estimate_log(lg, model, "nls", SolverSettings(dof=3))
     err = _errors(tr, lg)
-    bound = rms_bound(crlb_std(model, lg.reference["x_mm"], lg.reference["y_mm"],
-                               lg.reference["theta_rad"], dof=3))
+    bound = rms_bound(
+        crlb_std(model, lg.reference["x_mm"], lg.reference["y_mm"], lg.reference["theta_rad"], dof=3)
+    )
     rmse = np.sqrt(np.mean(err**2, axis=0))
     assert tr["valid"].all()
     np.testing.assert_array_less(rmse, 1.10 * bound)
@@ -71,8 +76,7 @@ def test_global_acquisition_needs_no_initial_guess(model_path, tmp_path):
     simulate("kawato3", p, trajectory="standstill", duration_s=0.5, rate_hz=800, seed=23)
     lg = read_log(p)
     # start guess a third of a pitch off: only the pitch is taken from it
-    tr = estimate_log(lg, load_model(model_path), "nls",
-                      SolverSettings(start_x_mm=-15.0, start_y_mm=18.0))
+    tr = estimate_log(lg, load_model(model_path), "nls", SolverSettings(start_x_mm=-15.0, start_y_mm=18.0))
     assert abs(tr["x_mm"][0] - lg.reference["x_mm"][0]) < 0.1
     assert abs(tr["y_mm"][0] - lg.reference["y_mm"][0]) < 0.1
     # a start one pitch over puts the run in that pitch

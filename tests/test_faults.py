@@ -38,8 +38,15 @@ def faulty(tmp_path_factory, model_path):
     black = (lg.t_s >= 6.0) & (lg.t_s < 6.05)
     v[black] = np.nan
     write_log(d / "faulty.parquet", lg)
-    return {"log": lg, "path": d / "faulty.parquet", "drop": drop, "spikes": spikes,
-            "stuck": stuck, "black": black, "n": n}
+    return {
+        "log": lg,
+        "path": d / "faulty.parquet",
+        "drop": drop,
+        "spikes": spikes,
+        "stuck": stuck,
+        "black": black,
+        "n": n,
+    }
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -59,8 +66,7 @@ def test_faults_do_not_break_any_solver(solver, faulty, model_path):
     assert rmse_after < 1.3 * np.hypot(*bound)
     assert err[after].max() < 0.2
     assert valid[after].mean() > 0.99
-    np.testing.assert_array_equal(tr["periods_x"][after & valid],
-                                  np.floor(tr["x_mm"][after & valid] / 50.8))
+    np.testing.assert_array_equal(tr["periods_x"][after & valid], np.floor(tr["x_mm"][after & valid] / 50.8))
     # spikes were caught as outliers on B_y
     rejected = tr.meta["stats"]["rejected"]
     assert 0.8 * len(faulty["spikes"]) <= rejected["B_y"] <= 1.5 * len(faulty["spikes"])
@@ -75,8 +81,9 @@ def test_estimate_cli_warns_about_a_stuck_channel(faulty, model_path, tmp_path):
     from magpipe.cli import main
 
     out = tmp_path / "t.parquet"
-    r = CliRunner().invoke(main, ["estimate", str(faulty["path"]), "--model", str(model_path),
-                                  "-o", str(out)])
+    r = CliRunner().invoke(
+        main, ["estimate", str(faulty["path"]), "--model", str(model_path), "-o", str(out)]
+    )
     assert r.exit_code == 0, r.output
     assert "warning: channel C_x is stuck at 2.5 V" in r.stderr
     cols, meta = read_columns(out, ["valid"])
@@ -89,13 +96,25 @@ def test_killing_estimate_leaves_the_earlier_output_intact(sig, model_path, tmp_
     simulate("kawato3", log, trajectory="zigzag", duration_s=400, rate_hz=2000, seed=3)
     out = tmp_path / "traj.parquet"
     out.write_bytes(b"earlier output")
-    cmd = [sys.executable, "-m", "magpipe", "estimate", str(log), "--model", str(model_path),
-           "--solver", "glsdc", "--batch-rows", "20000", "-o", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "magpipe",
+        "estimate",
+        str(log),
+        "--model",
+        str(model_path),
+        "--solver",
+        "glsdc",
+        "--batch-rows",
+        "20000",
+        "-o",
+        str(out),
+    ]
     p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     # wait until the run is writing its temp file, then kill it
     deadline = time.time() + 60
-    while time.time() < deadline and not any(f.name.startswith(".magpipe-")
-                                             for f in tmp_path.iterdir()):
+    while time.time() < deadline and not any(f.name.startswith(".magpipe-") for f in tmp_path.iterdir()):
         time.sleep(0.05)
     time.sleep(0.3)
     assert p.poll() is None, "the run finished before it could be killed"
@@ -115,8 +134,9 @@ def test_a_model_for_other_channels_is_refused_cleanly(tmp_path, model_path):
 
     log = tmp_path / "lin.parquet"
     simulate("linear4", log, trajectory="standstill", duration_s=0.2, seed=1)
-    r = CliRunner().invoke(main, ["estimate", str(log), "--model", str(model_path),
-                                  "-o", str(tmp_path / "t.parquet")])
+    r = CliRunner().invoke(
+        main, ["estimate", str(log), "--model", str(model_path), "-o", str(tmp_path / "t.parquet")]
+    )
     assert r.exit_code == 1
     assert r.stderr.count("\n") == 1 and "fitted for layout kawato3" in r.stderr
     assert not (tmp_path / "t.parquet").exists()

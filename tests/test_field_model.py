@@ -18,8 +18,9 @@ def test_kernel_matches_numpy_basis_and_finite_differences(basis, hs, rng):
     lay = load_layout("kawato3")
     m = default_truth_model(lay, basis, hs, seed=3)
     m = FieldModel(**{**m.__dict__, "offset_v": rng.normal(0, 0.01, 6)})
-    poses = np.column_stack([rng.uniform(-100, 100, 20), rng.uniform(-100, 100, 20),
-                             rng.uniform(-0.3, 0.3, 20)])
+    poses = np.column_stack(
+        [rng.uniform(-100, 100, 20), rng.uniform(-100, 100, 20), rng.uniform(-0.3, 0.3, 20)]
+    )
     h, jac = m.predict(*poses.T)
     # independent evaluation: world field in numpy, rotated into the body frame
     ref = np.empty_like(h)

@@ -47,20 +47,37 @@ def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("fieldmap")
     lay = load_layout("kawato3")
     truth = default_truth_model(lay)
-    extra = replace(truth, coef=np.zeros_like(truth.coef), offset_v=np.zeros(len(lay.channels)),
-                    residual_map=_distortion(lay))
+    extra = replace(
+        truth,
+        coef=np.zeros_like(truth.coef),
+        offset_v=np.zeros(len(lay.channels)),
+        residual_map=_distortion(lay),
+    )
     simulate(lay, d / "raster.parquet", trajectory="raster", duration_s=40.0, seed=1)
     t = np.arange(0.0, 12.0, 1 / 800)
-    loop = pd.DataFrame({"t_s": t, "x_mm": 50.8 + 18 * np.cos(2 * np.pi * t / 6),
-                         "y_mm": 50.8 + 18 * np.sin(2 * np.pi * t / 4),
-                         "theta_rad": np.deg2rad(3.0) * np.sin(2 * np.pi * t / 5)})
+    loop = pd.DataFrame(
+        {
+            "t_s": t,
+            "x_mm": 50.8 + 18 * np.cos(2 * np.pi * t / 6),
+            "y_mm": 50.8 + 18 * np.sin(2 * np.pi * t / 4),
+            "theta_rad": np.deg2rad(3.0) * np.sin(2 * np.pi * t / 5),
+        }
+    )
     loop.to_csv(d / "loop.csv", index=False)
     simulate(lay, d / "loop.parquet", trajectory=str(d / "loop.csv"), seed=2)
     cal = _with_field(read_log(d / "raster.parquet"), extra)
     test = _with_field(read_log(d / "loop.parquet"), extra)
     model = fit_log(cal).model
-    return {"dir": d, "layout": lay, "truth": truth, "extra": extra, "cal": cal, "test": test,
-            "model": model, "mapped": fit_field_map(cal, model)}
+    return {
+        "dir": d,
+        "layout": lay,
+        "truth": truth,
+        "extra": extra,
+        "cal": cal,
+        "test": test,
+        "model": model,
+        "mapped": fit_field_map(cal, model),
+    }
 
 
 def test_bspline_weights_partition_unity():
@@ -76,11 +93,11 @@ def test_numpy_map_matches_the_kernel():
     m = default_truth_model(lay)
     rng = np.random.default_rng(3)
     centres = np.array([[s.x_mm, s.y_mm] for s in lay.sensors])
-    rm = ResidualMap(2.5, centres + rng.uniform(-5, 5, (3, 2)),
-                     rng.standard_normal((3, 3, 12, 9)) * 0.01, {})
+    rm = ResidualMap(2.5, centres + rng.uniform(-5, 5, (3, 2)), rng.standard_normal((3, 3, 12, 9)) * 0.01, {})
     only_map = replace(m, coef=np.zeros_like(m.coef), offset_v=np.zeros(6), residual_map=rm)
-    poses = np.stack([rng.uniform(-5, 30, 3000), rng.uniform(-5, 30, 3000),
-                      rng.uniform(-0.1, 0.1, 3000)], axis=1)
+    poses = np.stack(
+        [rng.uniform(-5, 30, 3000), rng.uniform(-5, 30, 3000), rng.uniform(-0.1, 0.1, 3000)], axis=1
+    )
     h, _ = only_map.predict(*poses.T)
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
     for si, sen in enumerate(lay.sensors):
@@ -107,8 +124,7 @@ def test_field_map_brings_another_run_within_the_bound(runs):
         rmse[name] = np.sqrt(np.mean(err[:, v] ** 2, axis=1))
         if name == "mapped":  # the run stays inside every sensor's map: nothing flagged
             assert not np.any(tr["flags"] & F_OUTSIDE_MAP)
-    print(f"bound {1e3 * bound} um, before {1e3 * rmse['fourier']} um, "
-          f"after {1e3 * rmse['mapped']} um")
+    print(f"bound {1e3 * bound} um, before {1e3 * rmse['fourier']} um, after {1e3 * rmse['mapped']} um")
     assert np.all(rmse["mapped"] <= 1.5 * bound)
     assert np.all(rmse["fourier"] >= 3.0 * bound)
 
@@ -122,7 +138,9 @@ def test_map_info_and_noise(runs):
         assert info["residual_rms_before_v"][ch] > 4 * NOISE_V  # the distortion left by the fit
         assert 0.9 * NOISE_V < info["residual_rms_after_v"][ch] < 1.1 * NOISE_V
         assert 0.9 * NOISE_V < info["holdout_rms_v"][ch] < 1.1 * NOISE_V
-    assert np.allclose(model.noise_v, [info["residual_rms_after_v"][c] for c in model.channels])
+    # the solvers' noise is the held-out residual, never below the fitted one
+    expect = [max(info["residual_rms_after_v"][c], info["holdout_rms_v"][c]) for c in model.channels]
+    assert np.allclose(model.noise_v, expect)
     for sid, m in info["mapped_mm"].items():  # the maps lie inside what each sensor swept
         sw = info["swept_mm"][sid]
         assert sw["x"][0] - 2.0 <= m["x"][0] < m["x"][1] <= sw["x"][1] + 2.0
@@ -162,8 +180,9 @@ def test_calibrate_field_writes_model(runs, tmp_path):
 
     write_log(tmp_path / "cal.parquet", runs["cal"].slice(slice(0, None, 2)))
     runs["model"].save(tmp_path / "m.json")
-    res = calibrate_field(tmp_path / "cal.parquet", tmp_path / "m.json", tmp_path / "m2.json",
-                          step_mm=4.0, smooth=0.1)
+    res = calibrate_field(
+        tmp_path / "cal.parquet", tmp_path / "m.json", tmp_path / "m2.json", step_mm=4.0, smooth=0.1
+    )
     assert res.output == str(tmp_path / "m2.json")
     back = load_model(tmp_path / "m2.json")
     assert back.residual_map.step_mm == 4.0
@@ -173,8 +192,7 @@ def test_calibrate_field_writes_model(runs, tmp_path):
 def test_existing_map_is_replaced(runs):
     mapped = runs["mapped"].model
     again = fit_field_map(runs["cal"].slice(slice(0, None, 4)), mapped, step_mm=5.0, smooth=0.1)
-    assert again.info["base_model"]["fingerprint"] == model_fingerprint(
-        replace(mapped, residual_map=None))
+    assert again.info["base_model"]["fingerprint"] == model_fingerprint(replace(mapped, residual_map=None))
     # the residual is taken against the Fourier part: the distortion is there again
     assert min(again.info["residual_rms_before_v"].values()) > 4 * NOISE_V
 

@@ -34,8 +34,16 @@ def test_auto_picks_the_true_harmonics_by_held_out_residual(raster_log):
 
 def test_full_basis_is_needed_for_a_product_field(tmp_path):
     log = tmp_path / "full.parquet"
-    simulate("kawato3", log, trajectory="raster", duration_s=30, rate_hz=400, seed=4,
-             basis="full", harmonics=(1, 3))
+    simulate(
+        "kawato3",
+        log,
+        trajectory="raster",
+        duration_s=30,
+        rate_hz=400,
+        seed=4,
+        basis="full",
+        harmonics=(1, 3),
+    )
     sep = fit_log(log, "separable", (1, 3))
     full = fit_log(log, "full", (1, 3))
     r_sep = np.mean(list(sep.residual_rms_v.values()))

@@ -21,8 +21,13 @@ from magpipe.io.mcap_raw import MAGIC
 from magpipe.layout import load_layout
 from magpipe.schema import read_json
 
-FUZZ = settings(max_examples=60, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 LAYOUT = load_layout("kawato3")
 CHANNELS = LAYOUT.channels
 
@@ -64,10 +69,8 @@ def _mcap_bytes():
     w.start()
     cid = w.register_channel(topic="/hall", message_encoding="json", schema_id=0)
     for i in range(len(t)):
-        msg = {"t_s": t[i], **{c: None if np.isnan(r[i, j]) else r[i, j]
-                               for j, c in enumerate(CHANNELS)}}
-        w.add_message(cid, log_time=i * 1250000, data=json.dumps(msg).encode(),
-                      publish_time=i * 1250000)
+        msg = {"t_s": t[i], **{c: None if np.isnan(r[i, j]) else r[i, j] for j, c in enumerate(CHANNELS)}}
+        w.add_message(cid, log_time=i * 1250000, data=json.dumps(msg).encode(), publish_time=i * 1250000)
     w.finish()
     return buf.getvalue()
 
@@ -88,17 +91,25 @@ LOG = _log_bytes()
 def mutations(draw, blob):
     """``blob`` with a few bytes flipped, overwritten, deleted or inserted, or cut short."""
     data = bytearray(blob)
-    ops = draw(st.lists(st.tuples(st.sampled_from(["flip", "set", "delete", "insert", "cut"]),
-                                  st.integers(0, 1 << 30), st.binary(min_size=1, max_size=8)),
-                        min_size=1, max_size=4))
+    ops = draw(
+        st.lists(
+            st.tuples(
+                st.sampled_from(["flip", "set", "delete", "insert", "cut"]),
+                st.integers(0, 1 << 30),
+                st.binary(min_size=1, max_size=8),
+            ),
+            min_size=1,
+            max_size=4,
+        )
+    )
     for op, pos, chunk in ops:
         pos %= len(data) + 1
         if op == "flip" and pos < len(data):
             data[pos] ^= 1 << (chunk[0] % 8)
         elif op == "set":
-            data[pos:pos + len(chunk)] = chunk
+            data[pos : pos + len(chunk)] = chunk
         elif op == "delete":
-            del data[pos:pos + len(chunk)]
+            del data[pos : pos + len(chunk)]
         elif op == "insert":
             data[pos:pos] = chunk
         elif op == "cut":
@@ -118,7 +129,7 @@ def ingest_outcome(blob, name="raw"):
             assert "\n" not in str(exc)
             assert os.listdir(d) == [name]
             return "error"
-        log = read_log(out)                   # what ingest wrote is a valid log
+        log = read_log(out)  # what ingest wrote is a valid log
         assert len(log) == result.rows > 0
         assert sorted(os.listdir(d)) == sorted([name, "log.parquet"])
         return "ok"
@@ -136,7 +147,7 @@ def test_ingest_random_bytes(blob, prefix):
 
 
 @FUZZ
-@given(st.text(alphabet="0123456789.,;-+eE \t\nnaNiIf\"xt_sAByCT\r", max_size=400))
+@given(st.text(alphabet='0123456789.,;-+eE \t\nnaNiIf"xt_sAByCT\r', max_size=400))
 def test_ingest_random_text(text):
     ingest_outcome(("t_s,A_x,A_y,B_x,B_y,C_x,C_y\n" + text).encode())
 
@@ -167,16 +178,16 @@ def test_read_log_mutated(blob):
 
 JSON = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
-    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
-                                                                 max_size=4),
-    max_leaves=12)
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
+    max_leaves=12,
+)
 
 
 @st.composite
 def layout_docs(draw):
     """A kawato3 layout with a few fields dropped or replaced by random JSON."""
     doc = json.loads(LAYOUT.to_json())
-    targets = [doc, *doc["sensors"], doc["zero"]]      # may be cut off from doc on the way
+    targets = [doc, *doc["sensors"], doc["zero"]]  # may be cut off from doc on the way
     for _ in range(draw(st.integers(1, 3))):
         target = draw(st.sampled_from(targets))
         key = draw(st.sampled_from(sorted(target) + ["extra"]))
@@ -191,8 +202,7 @@ def _read_layout_text(data):
     with tempfile.TemporaryDirectory() as d:
         path = Path(d, "layout.json")
         path.write_bytes(data)
-        for read in (load_layout, lambda p: read_json(p, "layout"),
-                     lambda p: read_json(p, "model")):
+        for read in (load_layout, lambda p: read_json(p, "layout"), lambda p: read_json(p, "model")):
             try:
                 read(path)
             except MagpipeError as exc:
@@ -212,6 +222,7 @@ def test_layout_mutated_bytes(blob):
 
 
 # -- cases the fuzzing found in the readers outside ingest (now fixed there) -----------------
+
 
 @pytest.mark.parametrize("meta", [b"[1]", b'"log"', b"3"])
 def test_read_log_metadata_not_an_object(tmp_path, meta):

@@ -33,8 +33,11 @@ def data():
     readings[3, 0] = np.nan
     readings[10:13, 4] = np.nan
     readings[N - 1, 5] = np.nan
-    ref = {"x_mm": rng.uniform(-50, 50, N), "y_mm": rng.uniform(-50, 50, N),
-           "theta_rad": rng.uniform(-0.2, 0.2, N)}
+    ref = {
+        "x_mm": rng.uniform(-50, 50, N),
+        "y_mm": rng.uniform(-50, 50, N),
+        "theta_rad": rng.uniform(-0.2, 0.2, N),
+    }
     return t, readings, ref
 
 
@@ -67,7 +70,7 @@ def write_parquet(path, data, t=None):
     cols = {"t_s": t0 if t is None else t}
     cols.update({c: readings[:, j] for j, c in enumerate(CHANNELS)})
     cols.update(ref)
-    cols["note"] = ["x"] * len(cols["t_s"])           # a non-numeric column nobody asked for
+    cols["note"] = ["x"] * len(cols["t_s"])  # a non-numeric column nobody asked for
     pq.write_table(pa.table(cols), path, row_group_size=100)
     return path
 
@@ -77,8 +80,9 @@ def mcap_messages(data, t=None, time_field="t_s"):
     t = t0 if t is None else t
     for i in range(len(t)):
         msg = {} if time_field is None else {time_field: float(t[i])}
-        msg.update({c: None if np.isnan(readings[i, j]) else float(readings[i, j])
-                    for j, c in enumerate(CHANNELS)})
+        msg.update(
+            {c: None if np.isnan(readings[i, j]) else float(readings[i, j]) for j, c in enumerate(CHANNELS)}
+        )
         msg.update({k: float(ref[k][i]) for k in REF})
         yield int(round(t[i] * 1e9)), msg
 
@@ -92,8 +96,9 @@ def write_mcap(path, messages, topic="/hall", encoding="json", extra=None):
         w.start()
         sid = w.register_schema(name="hall", encoding="jsonschema", data=schema)
         cid = w.register_channel(topic=topic, message_encoding=encoding, schema_id=sid)
-        other = w.register_channel(topic="/other", message_encoding="protobuf", schema_id=0) \
-            if extra else None
+        other = (
+            w.register_channel(topic="/other", message_encoding="protobuf", schema_id=0) if extra else None
+        )
         for k, (log_time, msg) in enumerate(messages):
             data = msg if isinstance(msg, bytes) else json.dumps(msg).encode()
             w.add_message(cid, log_time=log_time, data=data, publish_time=log_time, sequence=k)
@@ -127,8 +132,8 @@ def only(tmp_path, *names):
 
 # -- round trips -----------------------------------------------------------------------------
 
-@pytest.mark.parametrize("kind", ["csv", "csv-semicolon", "csv-tab", "csv-spaces",
-                                  "parquet", "mcap"])
+
+@pytest.mark.parametrize("kind", ["csv", "csv-semicolon", "csv-tab", "csv-spaces", "parquet", "mcap"])
 def test_every_format_gives_the_same_log(tmp_path, data, kind):
     raw = tmp_path / "raw"
     if kind == "csv":
@@ -139,7 +144,7 @@ def test_every_format_gives_the_same_log(tmp_path, data, kind):
         write_csv(raw, data, sep="\t")
     elif kind == "csv-spaces":
         write_csv(raw, data, sep="   ")
-        text = raw.read_text().replace("      ", "   nan   ")   # aligned text has no empty cells
+        text = raw.read_text().replace("      ", "   nan   ")  # aligned text has no empty cells
         raw.write_text(text.replace("\n   ", "\nnan   ").replace("   \n", "   nan\n"))
     elif kind == "parquet":
         write_parquet(raw, data)
@@ -159,7 +164,7 @@ def test_mcap_log_time_and_other_channels(tmp_path, data):
     raw = write_mcap(tmp_path / "raw.mcap", mcap_messages(data, time_field=None), extra=True)
     result = ingest(raw, LAYOUT, tmp_path / "log.parquet")
     log = read_log(tmp_path / "log.parquet")
-    np.testing.assert_allclose(log.t_s, t, rtol=0, atol=1e-9)    # log_time is whole ns
+    np.testing.assert_allclose(log.t_s, t, rtol=0, atol=1e-9)  # log_time is whole ns
     np.testing.assert_array_equal(log.readings_v, readings)
     assert result.notes == (f"skipped {N} MCAP messages not in JSON",)
     assert log.meta["source"]["time"] == {"column": "log_time", "unit": "ns"}
@@ -167,12 +172,15 @@ def test_mcap_log_time_and_other_channels(tmp_path, data):
 
 def test_mcap_topic_nested_fields_and_map(tmp_path, data):
     t, readings, ref = data
-    msgs = [(lt, {"time_ms": m["t_s"] * 1e3, "hall": {c: m[c] for c in CHANNELS},
-                  "x_mm": m["x_mm"]}) for lt, m in mcap_messages(data)]
+    msgs = [
+        (lt, {"time_ms": m["t_s"] * 1e3, "hall": {c: m[c] for c in CHANNELS}, "x_mm": m["x_mm"]})
+        for lt, m in mcap_messages(data)
+    ]
     raw = write_mcap(tmp_path / "raw.mcap", msgs, topic="/hall")
     out = tmp_path / "log.parquet"
-    ingest(raw, "kawato3", out, time_col="time_ms", time_unit="ms",
-           mapping=["B_x=hall.B_x"], topic="/hall")   # the rest match as hall.<name>
+    ingest(
+        raw, "kawato3", out, time_col="time_ms", time_unit="ms", mapping=["B_x=hall.B_x"], topic="/hall"
+    )  # the rest match as hall.<name>
     log = read_log(out)
     np.testing.assert_array_equal(log.t_s, np.array([m[1]["time_ms"] for m in msgs]) / 1e3)
     np.testing.assert_array_equal(log.readings_v, readings)
@@ -195,12 +203,19 @@ def test_map_time_unit_and_scale(tmp_path, data):
     log = read_log(out)
     np.testing.assert_array_equal(log.t_s, t_ms / 1000)
     np.testing.assert_array_equal(log.readings_v, mv * 0.001)
-    np.testing.assert_array_equal(log.reference["x_mm"], ref["x_mm"])    # not scaled
+    np.testing.assert_array_equal(log.reference["x_mm"], ref["x_mm"])  # not scaled
     assert result.nan_counts == expected_nan_counts(readings)
     assert result.columns["A_x"] == "ch0" and result.columns["t_s"] == "time"
     # the same as NAME=COLUMN strings, as the CLI passes them
-    ingest(raw, "kawato3", out, mapping=[f"{k}={v}" for k, v in mapping.items()],
-           time_col="time", time_unit="ms", scale="0.001")
+    ingest(
+        raw,
+        "kawato3",
+        out,
+        mapping=[f"{k}={v}" for k, v in mapping.items()],
+        time_col="time",
+        time_unit="ms",
+        scale="0.001",
+    )
     np.testing.assert_array_equal(read_log(out).readings_v, mv * 0.001)
 
 
@@ -215,8 +230,11 @@ class FakeStdin:
 @pytest.mark.parametrize("kind", ["csv", "parquet", "mcap"])
 def test_stdin(tmp_path, data, monkeypatch, kind):
     src = tmp_path / "src"
-    {"csv": lambda: write_csv(src, data), "parquet": lambda: write_parquet(src, data),
-     "mcap": lambda: write_mcap(src, mcap_messages(data))}[kind]()
+    {
+        "csv": lambda: write_csv(src, data),
+        "parquet": lambda: write_parquet(src, data),
+        "mcap": lambda: write_mcap(src, mcap_messages(data)),
+    }[kind]()
     monkeypatch.setattr(sys, "stdin", FakeStdin(src.read_bytes()))
     result = ingest("-", "kawato3", tmp_path / "log.parquet")
     assert result.source == "<stdin>" and result.source_format == kind
@@ -224,12 +242,14 @@ def test_stdin(tmp_path, data, monkeypatch, kind):
 
 
 def test_stdin_bad_row_is_named(tmp_path, monkeypatch):
-    monkeypatch.setattr(sys, "stdin", FakeStdin(b"t_s,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,2,3,4,5,6\n"
-                                                b"1,1,2,3,4,5,six\n"))
+    monkeypatch.setattr(
+        sys, "stdin", FakeStdin(b"t_s,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,2,3,4,5,6\n1,1,2,3,4,5,six\n")
+    )
     with pytest.raises(InputError) as err:
         ingest("-", "kawato3", tmp_path / "log.parquet")
-    assert str(err.value) == ("<stdin> row 2, column C_y: expected a number or an empty cell; "
-                              "got 'six' (line 3)")
+    assert str(err.value) == (
+        "<stdin> row 2, column C_y: expected a number or an empty cell; got 'six' (line 3)"
+    )
     only(tmp_path)
 
 
@@ -244,8 +264,7 @@ def test_summary(tmp_path, data):
 
 def test_blank_lines_and_spaces(tmp_path):
     raw = tmp_path / "raw.csv"
-    raw.write_text("t_s, A_x, A_y, B_x, B_y, C_x, C_y\n\n0, 1, 2, 3, 4, 5, NA\n\n"
-                   "0.5,1 , 2,3,4,5,6\n,,,,,,\n")
+    raw.write_text("t_s, A_x, A_y, B_x, B_y, C_x, C_y\n\n0, 1, 2, 3, 4, 5, NA\n\n0.5,1 , 2,3,4,5,6\n,,,,,,\n")
     result = ingest(raw, "kawato3", tmp_path / "log.parquet")
     assert result.rows == 2 and result.nan_counts["C_y"] == 1
     assert result.notes == ("skipped 3 blank lines",)
@@ -253,14 +272,14 @@ def test_blank_lines_and_spaces(tmp_path):
     raw.write_text("t_s,A_x,A_y,B_x,B_y,C_x,C_y\n\n0,1,2,3,4,5,6\n\n0,1,2,3,4,5,6\n")
     with pytest.raises(InputError) as err:
         ingest(raw, "kawato3", tmp_path / "log.parquet")
-    assert str(err.value) == (f"{raw} row 4, column t_s: t_s must increase; got 0.0 after 0.0 "
-                              "(line 5)")
+    assert str(err.value) == (f"{raw} row 4, column t_s: t_s must increase; got 0.0 after 0.0 (line 5)")
     raw.write_text("t_s,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,2,3,4,5,6\n   \n")
     with pytest.raises(FormatError) as err:
         ingest(raw, "kawato3", tmp_path / "log.parquet")
-    assert str(err.value) == (f"{raw} row 2, column A_x: expected 7 fields like the header; "
-                              "got 1 (line 3: only spaces)")
-    only(tmp_path, "raw.csv", "log.parquet")         # the first, good run's
+    assert str(err.value) == (
+        f"{raw} row 2, column A_x: expected 7 fields like the header; got 1 (line 3: only spaces)"
+    )
+    only(tmp_path, "raw.csv", "log.parquet")  # the first, good run's
 
 
 def test_parquet_types(tmp_path):
@@ -268,8 +287,10 @@ def test_parquet_types(tmp_path):
     import pyarrow.parquet as pq
 
     n = 5
-    cols = {"timestamp": pa.array(np.arange(n) * 1250, pa.timestamp("us")),
-            **{c: pa.array(np.arange(n) + j, pa.int32()) for j, c in enumerate(CHANNELS)}}
+    cols = {
+        "timestamp": pa.array(np.arange(n) * 1250, pa.timestamp("us")),
+        **{c: pa.array(np.arange(n) + j, pa.int32()) for j, c in enumerate(CHANNELS)},
+    }
     cols["C_y"] = pa.array(["1.5", "", None, " 2", "3e-3"])
     pq.write_table(pa.table(cols), tmp_path / "raw.parquet")
     result = ingest(tmp_path / "raw.parquet", "kawato3", tmp_path / "log.parquet")
@@ -280,13 +301,19 @@ def test_parquet_types(tmp_path):
     assert result.nan_counts["C_y"] == 2
     cols["C_y"] = pa.array([True] * n)
     pq.write_table(pa.table(cols), tmp_path / "raw.parquet")
-    with pytest.raises(FormatError, match=r"raw.parquet column C_y: expected a numeric "
-                                          r"column; got bool$"):
+    with pytest.raises(
+        FormatError,
+        match=r"raw.parquet column C_y: expected a numeric "
+        r"column; got bool$",
+    ):
         ingest(tmp_path / "raw.parquet", "kawato3", tmp_path / "log.parquet")
     cols["C_y"] = pa.array(["1", "2", "3", "four", "5"])
     pq.write_table(pa.table(cols), tmp_path / "raw.parquet")
-    with pytest.raises(InputError, match=r"raw.parquet row 4, column C_y: expected a number or "
-                                         r"an empty cell; got 'four'$"):
+    with pytest.raises(
+        InputError,
+        match=r"raw.parquet row 4, column C_y: expected a number or "
+        r"an empty cell; got 'four'$",
+    ):
         ingest(tmp_path / "raw.parquet", "kawato3", tmp_path / "log.parquet")
 
 
@@ -300,45 +327,106 @@ def row(t, a="1"):
 
 
 BAD_CSV = [
-    ("ragged-short", H + row(0) + "0.1,1,2,3\n",
-     FormatError, "row 2, column B_y: expected 8 fields like the header; got 4 (line 3)"),
-    ("ragged-long", H + row(0) + "0.1,1,2,3,4,5,6,7,8\n",
-     FormatError, "row 2: expected 8 fields like the header; got 9 (line 3)"),
-    ("non-numeric", H + row(0) + row(0.1) + row(0.2, "1.2.3"),
-     InputError, "row 3, column A_x: expected a number or an empty cell; got '1.2.3' (line 4)"),
-    ("infinite", H + row(0) + row(0.1, "-inf"),
-     InputError, "row 2, column A_x: expected a finite number or an empty cell; got -inf (line 3)"),
-    ("missing-channel", "t_s,A_x,A_y,B_x,B_y,C_x\n0,1,2,3,4,5\n",
-     InputError, "column C_y: missing channel column C_y (layout kawato3); the columns are t_s, "
-                 "A_x, A_y, B_x, B_y, C_x; map one with --map C_y=COLUMN"),
-    ("no-time", "A_x,A_y,B_x,B_y,C_x,C_y\n1,2,3,4,5,6\n",
-     InputError, "no time column: expected one of t_s, t, time, timestamp (or give --time-col); "
-                 "the columns are A_x, A_y, B_x, B_y, C_x, C_y"),
-    ("time-equal", H + row(0) + row(0.5125) + row(0.5125),
-     InputError, "row 3, column t_s: t_s must increase; got 0.5125 after 0.5125 (line 4)"),
-    ("time-back", H + row(0) + row(2) + row(1),
-     InputError, "row 3, column t_s: t_s must increase; got 1.0 after 2.0 (line 4)"),
-    ("time-empty", H + row(0) + row(""),
-     InputError, "row 2, column t_s: t_s is empty; every sample needs a time (line 3)"),
-    ("time-nan", H + row(0) + row("NaN"),
-     InputError, "row 2, column t_s: t_s is empty; every sample needs a time (line 3)"),
-    ("binary", "\x00\x01\x02\x03garbage\n",
-     FormatError, "binary data, not CSV text (a NUL byte on line 1); expected a CSV, Parquet or "
-                  "MCAP file"),
-    ("not-utf8", "\udcff\udcfe\udc89garbage\n",
-     FormatError, "not UTF-8 text (byte 0xff at offset 0); expected a CSV, Parquet or MCAP file"),
-    ("latin-1-cell", H + row(0) + "0.1,1,\udce9,3,4,5,6,7\n",
-     FormatError, "row 2, column A_y: not UTF-8 text (line 3); a CSV file must be UTF-8"),
+    (
+        "ragged-short",
+        H + row(0) + "0.1,1,2,3\n",
+        FormatError,
+        "row 2, column B_y: expected 8 fields like the header; got 4 (line 3)",
+    ),
+    (
+        "ragged-long",
+        H + row(0) + "0.1,1,2,3,4,5,6,7,8\n",
+        FormatError,
+        "row 2: expected 8 fields like the header; got 9 (line 3)",
+    ),
+    (
+        "non-numeric",
+        H + row(0) + row(0.1) + row(0.2, "1.2.3"),
+        InputError,
+        "row 3, column A_x: expected a number or an empty cell; got '1.2.3' (line 4)",
+    ),
+    (
+        "infinite",
+        H + row(0) + row(0.1, "-inf"),
+        InputError,
+        "row 2, column A_x: expected a finite number or an empty cell; got -inf (line 3)",
+    ),
+    (
+        "missing-channel",
+        "t_s,A_x,A_y,B_x,B_y,C_x\n0,1,2,3,4,5\n",
+        InputError,
+        "column C_y: missing channel column C_y (layout kawato3); the columns are t_s, "
+        "A_x, A_y, B_x, B_y, C_x; map one with --map C_y=COLUMN",
+    ),
+    (
+        "no-time",
+        "A_x,A_y,B_x,B_y,C_x,C_y\n1,2,3,4,5,6\n",
+        InputError,
+        "no time column: expected one of t_s, t, time, timestamp (or give --time-col); "
+        "the columns are A_x, A_y, B_x, B_y, C_x, C_y",
+    ),
+    (
+        "time-equal",
+        H + row(0) + row(0.5125) + row(0.5125),
+        InputError,
+        "row 3, column t_s: t_s must increase; got 0.5125 after 0.5125 (line 4)",
+    ),
+    (
+        "time-back",
+        H + row(0) + row(2) + row(1),
+        InputError,
+        "row 3, column t_s: t_s must increase; got 1.0 after 2.0 (line 4)",
+    ),
+    (
+        "time-empty",
+        H + row(0) + row(""),
+        InputError,
+        "row 2, column t_s: t_s is empty; every sample needs a time (line 3)",
+    ),
+    (
+        "time-nan",
+        H + row(0) + row("NaN"),
+        InputError,
+        "row 2, column t_s: t_s is empty; every sample needs a time (line 3)",
+    ),
+    (
+        "binary",
+        "\x00\x01\x02\x03garbage\n",
+        FormatError,
+        "binary data, not CSV text (a NUL byte on line 1); expected a CSV, Parquet or MCAP file",
+    ),
+    (
+        "not-utf8",
+        "\udcff\udcfe\udc89garbage\n",
+        FormatError,
+        "not UTF-8 text (byte 0xff at offset 0); expected a CSV, Parquet or MCAP file",
+    ),
+    (
+        "latin-1-cell",
+        H + row(0) + "0.1,1,\udce9,3,4,5,6,7\n",
+        FormatError,
+        "row 2, column A_y: not UTF-8 text (line 3); a CSV file must be UTF-8",
+    ),
     ("empty", "", FormatError, "empty file; expected a CSV header row, or a Parquet or MCAP file"),
     ("header-only", H, InputError, "no data rows after the header"),
-    ("no-header", row(0) + row(1),
-     FormatError, "line 1 must be a header row naming the columns (e.g. t_s,A_x,...); got "
-                  "numbers: '0,1,2,3,4,5,6,7'"),
-    ("duplicate-column", "t_s,A_x,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,1,2,3,4,5,6\n",
-     FormatError, "column A_x: duplicate column name 'A_x' in the header (line 1)"),
-    ("gzip", "\x1f\udc8b\x08\x00rest",
-     FormatError, "gzip-compressed; decompress it first, e.g. gunzip -c FILE | magpipe ingest - "
-                  "..."),
+    (
+        "no-header",
+        row(0) + row(1),
+        FormatError,
+        "line 1 must be a header row naming the columns (e.g. t_s,A_x,...); got numbers: '0,1,2,3,4,5,6,7'",
+    ),
+    (
+        "duplicate-column",
+        "t_s,A_x,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,1,2,3,4,5,6\n",
+        FormatError,
+        "column A_x: duplicate column name 'A_x' in the header (line 1)",
+    ),
+    (
+        "gzip",
+        "\x1f\udc8b\x08\x00rest",
+        FormatError,
+        "gzip-compressed; decompress it first, e.g. gunzip -c FILE | magpipe ingest - ...",
+    ),
 ]
 
 
@@ -365,19 +453,31 @@ def test_failure_keeps_an_older_output(tmp_path):
     only(tmp_path, "log.csv", "out.parquet")
 
 
-@pytest.mark.parametrize("kwargs,message", [
-    ({"time_unit": "sec"}, "--time-unit: expected one of s, ms, us, ns; got 'sec'"),
-    ({"scale": "x"}, "--scale: expected a number; got 'x'"),
-    ({"scale": 0}, "--scale: expected a finite non-zero number; got 0"),
-    ({"mapping": {"Q_x": "ch0"}}, "--map Q_x=ch0: Q_x is neither a channel of layout kawato3 "
-                                  "(A_x, A_y, B_x, B_y, C_x, C_y) nor a reference column "
-                                  "(x_mm, y_mm, theta_rad, z_mm) nor t_s"),
-    ({"mapping": ["A_x"]}, "--map: expected NAME=COLUMN (e.g. A_x=ch0); got 'A_x'"),
-    ({"mapping": {"A_x": "ch9"}}, "{raw} column ch9: no column ch9 (from --map A_x=ch9); the "
-                                  "columns are t_s, A_x, A_y, B_x, B_y, C_x, C_y, x_mm"),
-    ({"time_col": "clock"}, "{raw} column clock: no time column clock (--time-col); the columns "
-                            "are t_s, A_x, A_y, B_x, B_y, C_x, C_y, x_mm"),
-])
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"time_unit": "sec"}, "--time-unit: expected one of s, ms, us, ns; got 'sec'"),
+        ({"scale": "x"}, "--scale: expected a number; got 'x'"),
+        ({"scale": 0}, "--scale: expected a finite non-zero number; got 0"),
+        (
+            {"mapping": {"Q_x": "ch0"}},
+            "--map Q_x=ch0: Q_x is neither a channel of layout kawato3 "
+            "(A_x, A_y, B_x, B_y, C_x, C_y) nor a reference column "
+            "(x_mm, y_mm, theta_rad, z_mm) nor t_s",
+        ),
+        ({"mapping": ["A_x"]}, "--map: expected NAME=COLUMN (e.g. A_x=ch0); got 'A_x'"),
+        (
+            {"mapping": {"A_x": "ch9"}},
+            "{raw} column ch9: no column ch9 (from --map A_x=ch9); the "
+            "columns are t_s, A_x, A_y, B_x, B_y, C_x, C_y, x_mm",
+        ),
+        (
+            {"time_col": "clock"},
+            "{raw} column clock: no time column clock (--time-col); the columns "
+            "are t_s, A_x, A_y, B_x, B_y, C_x, C_y, x_mm",
+        ),
+    ],
+)
 def test_bad_options(tmp_path, kwargs, message):
     raw = tmp_path / "log.csv"
     raw.write_text(H + row(0))
@@ -420,19 +520,30 @@ def test_bad_mcap(tmp_path, data):
 
     cases = [
         (msgs(4, b"[1, 2]"), "row 5: expected a JSON object per message; got list"),
-        (msgs(4, b"{not json"), "row 5: message is not JSON (Expecting property name enclosed "
-                                "in double quotes: line 1...)"),
-        (msgs(4, {"t_s": 0.5, **{c: "1.5" for c in CHANNELS}}),
-         "row 5, column A_x: expected a number or null; got \"1.5\""),
+        (
+            msgs(4, b"{not json"),
+            "row 5: message is not JSON (Expecting property name enclosed in double quotes: line 1...)",
+        ),
+        (
+            msgs(4, {"t_s": 0.5, **{c: "1.5" for c in CHANNELS}}),
+            'row 5, column A_x: expected a number or null; got "1.5"',
+        ),
         (msgs(4, {"t_s": None, "A_x": 1}), "row 5, column t_s: the time field t_s is null"),
-        (msgs(4, {"t_s": 9.0, "A_x": 1}),
-         f"row 6, column t_s: t_s must increase; got {float(data[0][5])!r} after 9.0"),
-        (msgs(4, {"t_s": 9.0, "status": "ok"}),
-         "row 5: message on topic /hall has none of the fields A_x, A_y, B_x, B_y, C_x, C_y, "
-         "x_mm, y_mm, theta_rad; give the topic of the Hall samples"),
-        (msgs(0, {"t_s": 0.0, "A_x": 1}), "column A_y: missing channel field A_y (layout "
-                                          "kawato3); the fields are t_s, A_x; map one with "
-                                          "--map A_y=FIELD"),
+        (
+            msgs(4, {"t_s": 9.0, "A_x": 1}),
+            f"row 6, column t_s: t_s must increase; got {float(data[0][5])!r} after 9.0",
+        ),
+        (
+            msgs(4, {"t_s": 9.0, "status": "ok"}),
+            "row 5: message on topic /hall has none of the fields A_x, A_y, B_x, B_y, C_x, C_y, "
+            "x_mm, y_mm, theta_rad; give the topic of the Hall samples",
+        ),
+        (
+            msgs(0, {"t_s": 0.0, "A_x": 1}),
+            "column A_y: missing channel field A_y (layout "
+            "kawato3); the fields are t_s, A_x; map one with "
+            "--map A_y=FIELD",
+        ),
     ]
     for k, (messages, message) in enumerate(cases):
         raw = write_mcap(tmp_path / f"bad{k}.mcap", messages)
@@ -454,27 +565,36 @@ def test_damaged_parquet(tmp_path, data):
 
 # -- batches ---------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("kind", ["csv", "parquet", "mcap"])
-@pytest.mark.parametrize("bad", [9, 10, 11])      # last row of batch 2, first of 3, second of 3
+@pytest.mark.parametrize("bad", [9, 10, 11])  # last row of batch 2, first of 3, second of 3
 def test_time_order_across_batch_edges(tmp_path, data, kind, bad):
     t = data[0].copy()
-    t[bad - 1] = t[bad - 2]            # 1-based row `bad` repeats the row before it
+    t[bad - 1] = t[bad - 2]  # 1-based row `bad` repeats the row before it
     raw = tmp_path / "raw"
-    {"csv": lambda: write_csv(raw, data, t=t), "parquet": lambda: write_parquet(raw, data, t=t),
-     "mcap": lambda: write_mcap(raw, mcap_messages(data, t=t))}[kind]()
+    {
+        "csv": lambda: write_csv(raw, data, t=t),
+        "parquet": lambda: write_parquet(raw, data, t=t),
+        "mcap": lambda: write_mcap(raw, mcap_messages(data, t=t)),
+    }[kind]()
     with pytest.raises(InputError) as err:
         ingest(raw, "kawato3", tmp_path / "log.parquet", batch_rows=5)
     where = f" (line {bad + 1})" if kind == "csv" else ""
-    assert str(err.value) == (f"{raw} row {bad}, column t_s: t_s must increase; "
-                              f"got {float(t[bad - 1])!r} after {float(t[bad - 2])!r}{where}")
+    assert str(err.value) == (
+        f"{raw} row {bad}, column t_s: t_s must increase; "
+        f"got {float(t[bad - 1])!r} after {float(t[bad - 2])!r}{where}"
+    )
     only(tmp_path, "raw")
 
 
 @pytest.mark.parametrize("kind", ["csv", "parquet", "mcap"])
 def test_small_batches_same_log(tmp_path, data, kind):
     raw = tmp_path / "raw"
-    {"csv": lambda: write_csv(raw, data), "parquet": lambda: write_parquet(raw, data),
-     "mcap": lambda: write_mcap(raw, mcap_messages(data))}[kind]()
+    {
+        "csv": lambda: write_csv(raw, data),
+        "parquet": lambda: write_parquet(raw, data),
+        "mcap": lambda: write_mcap(raw, mcap_messages(data)),
+    }[kind]()
     result = ingest(raw, "kawato3", tmp_path / "log.parquet", batch_rows=7)
     check_log(tmp_path / "log.parquet", data, result)
 

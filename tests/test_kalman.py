@@ -21,14 +21,18 @@ PITCH = 50.8
 
 
 def _errors(tr, lg):
-    return np.column_stack([tr["x_mm"] - lg.reference["x_mm"], tr["y_mm"] - lg.reference["y_mm"],
-                            tr["theta_rad"] - lg.reference["theta_rad"]])
+    return np.column_stack(
+        [
+            tr["x_mm"] - lg.reference["x_mm"],
+            tr["y_mm"] - lg.reference["y_mm"],
+            tr["theta_rad"] - lg.reference["theta_rad"],
+        ]
+    )
 
 
 def _bound(model, lg, dof=2, channels_ok=None):
     ref = lg.reference
-    return crlb_std(model, ref["x_mm"], ref["y_mm"], ref["theta_rad"], dof=dof,
-                    channels_ok=channels_ok)
+    return crlb_std(model, ref["x_mm"], ref["y_mm"], ref["theta_rad"], dof=dof, channels_ok=channels_ok)
 
 
 def _no_nan_marked_valid(tr):
@@ -41,8 +45,13 @@ def _no_nan_marked_valid(tr):
 def logs(tmp_path_factory):
     """Seeded kawato3 logs (Fourier field, 1 mV noise) of the trajectories the tests use."""
     d = tmp_path_factory.mktemp("kalman")
-    runs = {"standstill": (2.0, 41), "zigzag": (8.0, 42), "circle": (8.0, 43), "fast": (2.0, 44),
-            "rotation": (8.0, 45)}
+    runs = {
+        "standstill": (2.0, 41),
+        "zigzag": (8.0, 42),
+        "circle": (8.0, 43),
+        "fast": (2.0, 44),
+        "rotation": (8.0, 45),
+    }
     out = {}
     for name, (dur, seed) in runs.items():
         p = d / f"{name}.parquet"
@@ -154,8 +163,7 @@ def test_missing_readings(solver, model, logs):
     assert tr["flags"][np.argmax(after)] & C.F_ACQUIRED  # too uncertain for a local update
     sig = _bound(model, lg)
     assert np.all(np.abs(err[after]) < 5 * sig[after])
-    np.testing.assert_array_less(np.sqrt(np.mean(err[after] ** 2, axis=0)),
-                                 1.2 * rms_bound(sig[after]))
+    np.testing.assert_array_less(np.sqrt(np.mean(err[after] ** 2, axis=0)), 1.2 * rms_bound(sig[after]))
 
 
 @pytest.mark.parametrize("solver", FILTERS)
@@ -219,12 +227,12 @@ def linear4(tmp_path_factory):
     """The patent's field Bz = A sin(X + a) + B sin(Y + b) on four Bz sensors, fitted."""
     d = tmp_path_factory.mktemp("amp")
     fit_p = d / "fit.parquet"
-    simulate("linear4", fit_p, trajectory="zigzag", duration_s=4.0, seed=51, basis="separable",
-             harmonics=(1,))
+    simulate(
+        "linear4", fit_p, trajectory="zigzag", duration_s=4.0, seed=51, basis="separable", harmonics=(1,)
+    )
     model = fit_log(fit_p, "separable", (1,)).model
     p = d / "run.parquet"
-    simulate("linear4", p, trajectory="zigzag", duration_s=8.0, seed=52, basis="separable",
-             harmonics=(1,))
+    simulate("linear4", p, trajectory="zigzag", duration_s=8.0, seed=52, basis="separable", harmonics=(1,))
     lg = read_log(p)
     return model, replace(lg, readings_v=1.1 * lg.readings_v)  # a field 10% stronger
 
@@ -265,11 +273,14 @@ def test_check_takes_estimate_amplitude(model):
 
 
 @pytest.mark.parametrize("solver", FILTERS)
-@pytest.mark.parametrize("settings", [
-    SolverSettings(accel_std_mm_s2=1e-6),  # a covariance that collapses
-    SolverSettings(accel_std_mm_s2=1e7),  # one that hardly constrains
-    SolverSettings(ukf_alpha=1e-3, ukf_kappa=-3.9),  # a centre weight of -1e6 (ukf)
-])
+@pytest.mark.parametrize(
+    "settings",
+    [
+        SolverSettings(accel_std_mm_s2=1e-6),  # a covariance that collapses
+        SolverSettings(accel_std_mm_s2=1e7),  # one that hardly constrains
+        SolverSettings(ukf_alpha=1e-3, ukf_kappa=-3.9),  # a centre weight of -1e6 (ukf)
+    ],
+)
 def test_extreme_settings_never_break_a_run(solver, settings, model, logs):
     lg = logs["circle"]
     tr = estimate_log(lg, model, solver, replace(settings, dof=3))

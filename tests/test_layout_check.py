@@ -72,8 +72,7 @@ def test_dof3_bound_has_theta(kawato):
     th = np.deg2rad([-10.0, 0.0, 10.0])
     poses = np.stack(np.meshgrid(g, g, th, indexing="ij"), axis=-1).reshape(-1, 3)
     std = _bound(model, poses, 3)
-    assert res.bound["theta"]["rms"] == pytest.approx(np.sqrt(np.mean(std[:, 2] ** 2)) * 1e6,
-                                                      rel=1e-9)
+    assert res.bound["theta"]["rms"] == pytest.approx(np.sqrt(np.mean(std[:, 2] ** 2)) * 1e6, rel=1e-9)
     assert res.bound["theta"]["unit"] == "urad"
     assert res.grid["n_theta"] == 3
 
@@ -94,7 +93,8 @@ def test_moved_sensor_uses_its_own_world_field(kawato):
     h_same, _ = model.predict(p[:, 0], p[:, 1], p[:, 2])
     assert np.allclose(h_new[:, a], h_same[:, a], atol=1e-12)
     assert layout_check(moved, model, grid=8).bound["x"]["rms"] != pytest.approx(
-        layout_check(lay, model, grid=8).bound["x"]["rms"], rel=1e-6)
+        layout_check(lay, model, grid=8).bound["x"]["rms"], rel=1e-6
+    )
 
 
 def test_unknown_sensor_needs_field_from(kawato):
@@ -105,8 +105,7 @@ def test_unknown_sensor_needs_field_from(kawato):
     with pytest.raises(ModelError, match="sensor D has no field coefficients"):
         model_for_layout(model, new)
     m2, notes = model_for_layout(model, new, field_from="A")
-    assert m2.channels == new.channels and any("uses the field of model sensor A" in n
-                                               for n in notes)
+    assert m2.channels == new.channels and any("uses the field of model sensor A" in n for n in notes)
     four = layout_check(new, model, grid=8, field_from="A")
     three = layout_check(lay, model, grid=8)
     assert four.bound["x"]["rms"] < three.bound["x"]["rms"]  # more channels, tighter bound
@@ -121,8 +120,7 @@ def test_ambiguity_found_for_a_symmetric_layout():
     lay = load_layout("linear4")
     model = default_truth_model(lay)
     doc = lay.to_dict()
-    for s, (x, y) in zip(doc["sensors"], [(0, 0), (PITCH, 0), (0, PITCH), (PITCH, PITCH)],
-                         strict=True):
+    for s, (x, y) in zip(doc["sensors"], [(0, 0), (PITCH, 0), (0, PITCH), (PITCH, PITCH)], strict=True):
         s["x_mm"], s["y_mm"] = float(x), float(y)
     res = layout_check(Layout.from_dict(doc), model, grid=12)
     a = res.ambiguity
@@ -135,9 +133,19 @@ def test_ambiguity_found_for_a_symmetric_layout():
 def test_cli_layout_check(kawato, tmp_path):
     d, lay, _ = kawato
     (tmp_path / "lay.json").write_text(json.dumps(_layout_doc(lay, {"B": (-90.0, -130.0)})))
-    res = CliRunner().invoke(main, ["layout-check", str(tmp_path / "lay.json"), "--model",
-                                    str(d / "model.json"), "--grid", "8", "--plots",
-                                    str(tmp_path / "plots")])
+    res = CliRunner().invoke(
+        main,
+        [
+            "layout-check",
+            str(tmp_path / "lay.json"),
+            "--model",
+            str(d / "model.json"),
+            "--grid",
+            "8",
+            "--plots",
+            str(tmp_path / "plots"),
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert "Cramer-Rao bound: x rms" in res.output and "worst spot" in res.output
     png = (tmp_path / "plots" / "bound_map.png").read_bytes()
@@ -145,7 +153,8 @@ def test_cli_layout_check(kawato, tmp_path):
     doc = _layout_doc(lay)
     doc["sensors"][0]["id"] = "Z"
     (tmp_path / "bad.json").write_text(json.dumps(doc))
-    res = CliRunner().invoke(main, ["layout-check", str(tmp_path / "bad.json"), "--model",
-                                    str(d / "model.json")])
+    res = CliRunner().invoke(
+        main, ["layout-check", str(tmp_path / "bad.json"), "--model", str(d / "model.json")]
+    )
     assert res.exit_code == 1
     assert "Error: sensor Z has no field coefficients in the model" in res.output

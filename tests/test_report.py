@@ -25,17 +25,13 @@ PITCH = 50.8
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     d = tmp_path_factory.mktemp("report")
-    simulate("kawato3", d / "fit.parquet", trajectory="zigzag", duration_s=2.0, rate_hz=800,
-             seed=11)
+    simulate("kawato3", d / "fit.parquet", trajectory="zigzag", duration_s=2.0, rate_hz=800, seed=11)
     fit_log(d / "fit.parquet", "separable", (1, 5)).model.save(d / "model.json")
-    simulate("kawato3", d / "steps.parquet", trajectory="steps", duration_s=2.0, rate_hz=800,
-             seed=12)
+    simulate("kawato3", d / "steps.parquet", trajectory="steps", duration_s=2.0, rate_hz=800, seed=12)
     estimate(d / "steps.parquet", d / "model.json", d / "nls.parquet", "nls")
     estimate(d / "steps.parquet", d / "model.json", d / "glsdc.parquet", "glsdc")
-    simulate("kawato3", d / "circle.parquet", trajectory="circle", duration_s=1.0, rate_hz=800,
-             seed=13)
-    estimate(d / "circle.parquet", d / "model.json", d / "circle3.parquet", "nls",
-             SolverSettings(dof=3))
+    simulate("kawato3", d / "circle.parquet", trajectory="circle", duration_s=1.0, rate_hz=800, seed=13)
+    estimate(d / "circle.parquet", d / "model.json", d / "circle3.parquet", "nls", SolverSettings(dof=3))
     return d
 
 
@@ -73,8 +69,12 @@ def _slip_copy(src, dst, spans):
 
 
 def test_metrics_match_numpy(data, tmp_path):
-    res = report(data / "nls.parquet", tmp_path / "r.parquet", reference=data / "steps.parquet",
-                 json_path=tmp_path / "s.json")
+    res = report(
+        data / "nls.parquet",
+        tmp_path / "r.parquet",
+        reference=data / "steps.parquet",
+        json_path=tmp_path / "s.json",
+    )
     t, r = _cols(data / "nls.parquet"), _cols(data / "steps.parquet")
     assert np.array_equal(t["t_s"], r["t_s"])
     v = t["valid"]
@@ -146,8 +146,7 @@ def test_crlb_and_efficiency(data, tmp_path):
 
 
 def test_theta_metrics_dof3(data, tmp_path):
-    res = report(data / "circle3.parquet", tmp_path / "r.parquet",
-                 reference=data / "circle.parquet")
+    res = report(data / "circle3.parquet", tmp_path / "r.parquet", reference=data / "circle.parquet")
     t, r = _cols(data / "circle3.parquet"), _cols(data / "circle.parquet")
     v = t["valid"]
     e = np.angle(np.exp(1j * (t["theta_rad"] - r["theta_rad"])))[v] * 1e6
@@ -156,14 +155,19 @@ def test_theta_metrics_dof3(data, tmp_path):
     assert th["rmse"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-9)
     assert th["max"] == pytest.approx(np.abs(e).max(), rel=1e-9)
     assert res.summary["runs"][0]["precision"]["theta"]["std_rms"] == pytest.approx(
-        np.sqrt(np.mean(t["std_theta_rad"][v] ** 2)) * 1e6, rel=1e-9)
+        np.sqrt(np.mean(t["std_theta_rad"][v] ** 2)) * 1e6, rel=1e-9
+    )
     assert "theta RMSE [urad]" in res.table()
 
 
 def test_period_slips_counted(data, tmp_path):
     _slip_copy(data / "nls.parquet", tmp_path / "slip.parquet", [(100, 120), (500, 507)])
-    res = report(tmp_path / "slip.parquet", tmp_path / "r.parquet",
-                 reference=data / "steps.parquet", model=data / "model.json")
+    res = report(
+        tmp_path / "slip.parquet",
+        tmp_path / "r.parquet",
+        reference=data / "steps.parquet",
+        model=data / "model.json",
+    )
     acc = res.summary["runs"][0]["accuracy"]
     assert acc["x"]["slip_samples"] == 27 and acc["x"]["slip_events"] == 2
     assert acc["y"]["slip_samples"] == 0
@@ -173,8 +177,7 @@ def test_period_slips_counted(data, tmp_path):
 
 def test_report_parquet_per_sample_and_metrics(data, tmp_path):
     out = tmp_path / "r.parquet"
-    res = report([data / "nls.parquet", data / "glsdc.parquet"], out,
-                 reference=data / "steps.parquet")
+    res = report([data / "nls.parquet", data / "glsdc.parquet"], out, reference=data / "steps.parquet")
     c = _cols(out)
     n = len(_cols(data / "nls.parquet")["t_s"])
     assert len(c["t_s"]) == 2 * n
@@ -210,15 +213,15 @@ def test_no_reference_consistency(data, tmp_path):
     assert run["nis"]["ratio"] == pytest.approx(t["nis"][v].mean() / 4, rel=1e-12)
     assert 0.7 < run["nis"]["ratio"] < 1.3
     assert run["precision"]["x"]["std_rms"] == pytest.approx(
-        np.sqrt(np.mean(t["std_x_mm"][v] ** 2)) * 1e3, rel=1e-12)
+        np.sqrt(np.mean(t["std_x_mm"][v] ** 2)) * 1e3, rel=1e-12
+    )
     assert run["noise_v"] == _meta(data / "nls.parquet")["noise_v"]
     validate(json.loads((tmp_path / "s.json").read_text()), "summary", "s.json")
     assert np.isnan(_cols(tmp_path / "r.parquet")["err_x_um"]).all()
 
 
 def test_times_that_do_not_match_are_refused(data, tmp_path):
-    simulate("kawato3", tmp_path / "other.parquet", trajectory="steps", duration_s=1.0,
-             rate_hz=500, seed=1)
+    simulate("kawato3", tmp_path / "other.parquet", trajectory="steps", duration_s=1.0, rate_hz=500, seed=1)
     with pytest.raises(InputError, match="have no reference sample at the same t_s"):
         report(data / "nls.parquet", tmp_path / "r.parquet", reference=tmp_path / "other.parquet")
     assert not (tmp_path / "r.parquet").exists()
@@ -230,13 +233,22 @@ def test_gate_writes_outputs_then_fails(data, tmp_path):
     res = report(data / "nls.parquet", tmp_path / "a.parquet", reference=data / "steps.parquet")
     worst = max(res.summary["runs"][0]["accuracy"][ax]["max"] for ax in ("x", "y"))
     with pytest.raises(GateFailed) as info:
-        report(data / "nls.parquet", tmp_path / "b.parquet", reference=data / "steps.parquet",
-               json_path=tmp_path / "b.json", fail_above_um=worst * 0.999)
+        report(
+            data / "nls.parquet",
+            tmp_path / "b.parquet",
+            reference=data / "steps.parquet",
+            json_path=tmp_path / "b.json",
+            fail_above_um=worst * 0.999,
+        )
     assert info.value.exit_code == 3
     assert (tmp_path / "b.parquet").exists() and (tmp_path / "b.json").exists()
     assert json.loads((tmp_path / "b.json").read_text())["gate"]["passed"] is False
-    ok = report(data / "nls.parquet", tmp_path / "c.parquet", reference=data / "steps.parquet",
-                fail_above_um=worst * 1.001)
+    ok = report(
+        data / "nls.parquet",
+        tmp_path / "c.parquet",
+        reference=data / "steps.parquet",
+        fail_above_um=worst * 1.001,
+    )
     assert ok.gate["passed"] is True
     with pytest.raises(InputError, match="needs a reference"):
         report(data / "nls.parquet", tmp_path / "d.parquet", fail_above_um=10.0)
@@ -262,17 +274,33 @@ def test_mcap_channels_schemas_counts(data, tmp_path):
     cal = tmp_path / "cal.parquet"
     ix, iy = np.meshgrid(np.arange(4), np.arange(3), indexing="ij")
     ix, iy = ix.ravel(), iy.ravel()
-    pq.write_table(pa.table({"ix": ix, "iy": iy, "x_mm": 1.0 + 2 * ix, "y_mm": 5.0 + 2 * iy,
-                             "err_x_um": 10.0 * ix + iy, "err_y_um": -1.0 * iy,
-                             "count": (ix + 1) * 3}), cal)
+    pq.write_table(
+        pa.table(
+            {
+                "ix": ix,
+                "iy": iy,
+                "x_mm": 1.0 + 2 * ix,
+                "y_mm": 5.0 + 2 * iy,
+                "err_x_um": 10.0 * ix + iy,
+                "err_y_um": -1.0 * iy,
+                "count": (ix + 1) * 3,
+            }
+        ),
+        cal,
+    )
     out = tmp_path / "r.mcap"
-    res = report(data / "nls.parquet", tmp_path / "r.parquet", reference=data / "steps.parquet",
-                 mcap=out, caltable=cal, mcap_max_rate_hz=200.0)
+    res = report(
+        data / "nls.parquet",
+        tmp_path / "r.parquet",
+        reference=data / "steps.parquet",
+        mcap=out,
+        caltable=cal,
+        mcap_max_rate_hz=200.0,
+    )
     assert any("MCAP decimated to at most 200 Hz" in n for n in res.notes)
     summ, msgs, meta = _read_mcap(out)
     topics = {c.topic: summ.schemas[c.schema_id] for c in summ.channels.values()}
-    assert set(topics) == {"/pose/reference", "/pose/estimate", "/error", "/residual", "/raw",
-                           "/caltable"}
+    assert set(topics) == {"/pose/reference", "/pose/estimate", "/error", "/residual", "/raw", "/caltable"}
     assert topics["/pose/estimate"].name == "foxglove.PoseInFrame"
     assert topics["/pose/reference"].name == "foxglove.PoseInFrame"
     assert topics["/caltable"].name == "foxglove.Grid"
@@ -308,20 +336,33 @@ def test_mcap_channels_schemas_counts(data, tmp_path):
 
 def test_mcap_every_sample_below_limit_and_missing_caltable(data, tmp_path):
     out = tmp_path / "r.mcap"
-    res = report([data / "nls.parquet", data / "glsdc.parquet"], tmp_path / "r.parquet",
-                 mcap=out, caltable=tmp_path / "absent.parquet", mcap_max_rate_hz=1000.0)
+    res = report(
+        [data / "nls.parquet", data / "glsdc.parquet"],
+        tmp_path / "r.parquet",
+        mcap=out,
+        caltable=tmp_path / "absent.parquet",
+        mcap_max_rate_hz=1000.0,
+    )
     assert any("absent.parquet not found" in n for n in res.notes)
     summ, msgs, meta = _read_mcap(out)
-    assert set(msgs) == {"/pose/estimate/run0", "/pose/estimate/run1", "/residual/run0",
-                         "/residual/run1"}  # no reference: no /error, /raw, /pose/reference
+    assert set(msgs) == {
+        "/pose/estimate/run0",
+        "/pose/estimate/run1",
+        "/residual/run0",
+        "/residual/run1",
+    }  # no reference: no /error, /raw, /pose/reference
     n = len(_cols(data / "nls.parquet")["t_s"])
     assert all(len(v) == n for v in msgs.values())
     assert meta["magpipe"]["decimated"] == "false"
 
 
 def test_plots_written(data, tmp_path):
-    res = report([data / "nls.parquet", data / "glsdc.parquet"], tmp_path / "r.parquet",
-                 reference=data / "steps.parquet", plots=tmp_path / "plots")
+    res = report(
+        [data / "nls.parquet", data / "glsdc.parquet"],
+        tmp_path / "r.parquet",
+        reference=data / "steps.parquet",
+        plots=tmp_path / "plots",
+    )
     names = sorted(p.name for p in (tmp_path / "plots").iterdir())
     assert names == ["error_hist.png", "error_map.png", "error_time.png", "trajectory.png"]
     assert len(res.outputs["plots"]) == 4
@@ -329,5 +370,4 @@ def test_plots_written(data, tmp_path):
         b = p.read_bytes()
         assert b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) > 10_000
     report(data / "nls.parquet", tmp_path / "q.parquet", plots=tmp_path / "noref")
-    assert sorted(p.name for p in (tmp_path / "noref").iterdir()) == ["residual_time.png",
-                                                                       "trajectory.png"]
+    assert sorted(p.name for p in (tmp_path / "noref").iterdir()) == ["residual_time.png", "trajectory.png"]

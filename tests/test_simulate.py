@@ -13,8 +13,14 @@ def _digest(p):
 def test_same_seed_same_bytes(tmp_path):
     a, b, c = tmp_path / "a.parquet", tmp_path / "b.parquet", tmp_path / "c.parquet"
     for p, seed in ((a, 5), (b, 5), (c, 6)):
-        simulate("kawato3", p, trajectory="circle", duration_s=2, seed=seed,
-                 imperfections=Imperfections(offset_v=0.01, gain=0.01))
+        simulate(
+            "kawato3",
+            p,
+            trajectory="circle",
+            duration_s=2,
+            seed=seed,
+            imperfections=Imperfections(offset_v=0.01, gain=0.01),
+        )
     assert _digest(a) == _digest(b)
     assert _digest(a) != _digest(c)
 
@@ -31,8 +37,7 @@ def test_noise_and_reference_columns(tmp_path):
 
 def test_long_runs_stream_in_batches(tmp_path):
     p = tmp_path / "long.parquet"
-    simulate("kawato3", p, trajectory="zigzag", duration_s=60, rate_hz=10_000, seed=1,
-             batch_samples=200_000)
+    simulate("kawato3", p, trajectory="zigzag", duration_s=60, rate_hz=10_000, seed=1, batch_samples=200_000)
     import pyarrow.parquet as pq
 
     assert pq.ParquetFile(p).metadata.num_rows == 600_000

@@ -36,8 +36,7 @@ def test_unwrap_file_of_wrapped_positions(tmp_path):
     x = 120.0 * t - 3.0
     y = -40.0 * t + 10.0
     src = tmp_path / "wrapped.parquet"
-    write_table(src, {"t_s": t, "x_mm": np.mod(x, 50.8), "y_mm": np.mod(y, 50.8)},
-                {"format": "other-tool"})
+    write_table(src, {"t_s": t, "x_mm": np.mod(x, 50.8), "y_mm": np.mod(y, 50.8)}, {"format": "other-tool"})
     res = unwrap(src, tmp_path / "out.parquet", pitch_mm=50.8)
     cols, meta = read_columns(tmp_path / "out.parquet", ["x_mm", "y_mm", "periods_x"])
     # the first sample fixes the pitch: the rest follows it

@@ -32,8 +32,10 @@ def basis_matrix(terms, k, px_mm, py_mm):
 def sensor_world_xy(poses, sensor_x_mm, sensor_y_mm):
     """World position (N, 2) of a sensor at body-frame (sensor_x_mm, sensor_y_mm) for poses (N, 3)."""
     c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    return np.stack([poses[:, 0] + c * sensor_x_mm - s * sensor_y_mm,
-                     poses[:, 1] + s * sensor_x_mm + c * sensor_y_mm], axis=1)
+    return np.stack(
+        [poses[:, 0] + c * sensor_x_mm - s * sensor_y_mm, poses[:, 1] + s * sensor_x_mm + c * sensor_y_mm],
+        axis=1,
+    )
 
 
 def world_field_v(model, sensor_index, px_mm, py_mm):

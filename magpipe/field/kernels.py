@@ -47,8 +47,25 @@ def _bspline3(u):
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-               map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside, ws):
+def predict_ws(
+    pose,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    h_out,
+    jac_out,
+    outside,
+    ws,
+):
     """Fill ``h_out`` (C,) readings in V and ``jac_out`` (C, 3) dV/d(X mm, Y mm, theta rad).
 
     ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored
@@ -68,9 +85,9 @@ def predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax
     tdx = ws[4, 2]
     tdy = ws[5, 0]
     tcx = tx[: hmax + 1]
-    tsx = tx[hmax + 1:]
+    tsx = tx[hmax + 1 :]
     tcy = ty[: hmax + 1]
-    tsy = ty[hmax + 1:]
+    tsy = ty[hmax + 1 :]
     rot = ws[6]
     cache = ws[7, 0]
     gx = ws[8, 0]
@@ -275,23 +292,88 @@ def workspace(n_sensors, hmax):
 
 
 @njit(cache=True)
-def predict(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-            map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+def predict(
+    pose,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    h_out,
+    jac_out,
+    outside,
+):
     """:func:`predict_ws` with its own work array (simpler, slower: allocates per call)."""
     ws = workspace(sensor_xy.shape[0], hmax)
-    predict_ws(pose, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-               map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside, ws)
+    predict_ws(
+        pose,
+        sensor_xy,
+        terms,
+        coef,
+        offset,
+        ch_sensor,
+        ch_axis,
+        k,
+        hmax,
+        map_coef,
+        map_origin,
+        map_step,
+        map_shape,
+        h_out,
+        jac_out,
+        outside,
+        ws,
+    )
 
 
 @njit(cache=True)
-def predict_many(poses, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-                 map_coef, map_origin, map_step, map_shape, h_out, jac_out, outside):
+def predict_many(
+    poses,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    h_out,
+    jac_out,
+    outside,
+):
     """Vectorized :func:`predict` over poses (N, 3) into h_out (N, C), jac_out (N, C, 3)."""
     ws = workspace(sensor_xy.shape[0], hmax)
     for i in range(poses.shape[0]):
-        predict_ws(poses[i], sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax,
-                   map_coef, map_origin, map_step, map_shape, h_out[i], jac_out[i], outside[i],
-                   ws)
+        predict_ws(
+            poses[i],
+            sensor_xy,
+            terms,
+            coef,
+            offset,
+            ch_sensor,
+            ch_axis,
+            k,
+            hmax,
+            map_coef,
+            map_origin,
+            map_step,
+            map_shape,
+            h_out[i],
+            jac_out[i],
+            outside[i],
+            ws,
+        )
 
 
 @njit(cache=True)

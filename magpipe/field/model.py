@@ -164,8 +164,9 @@ class FieldModel:
         """
         from .kernels import predict_many
 
-        x, y, th = np.broadcast_arrays(np.asarray(x_mm, float), np.asarray(y_mm, float),
-                                       np.asarray(theta_rad, float))
+        x, y, th = np.broadcast_arrays(
+            np.asarray(x_mm, float), np.asarray(y_mm, float), np.asarray(theta_rad, float)
+        )
         poses = np.ascontiguousarray(np.stack([x.ravel(), y.ravel(), th.ravel()], axis=1))
         n, c = poses.shape[0], len(self.channels)
         h = np.empty((n, c))
@@ -179,9 +180,11 @@ class FieldModel:
         if gap_mm is None or float(gap_mm) == self.gap_mm:
             return self
         if self.residual_map is not None:
-            raise ModelError(f"this model's residual maps were calibrated at a {self.gap_mm} mm "
-                             f"gap and do not move to {gap_mm} mm; calibrate at that gap, or use "
-                             "the model without maps")
+            raise ModelError(
+                f"this model's residual maps were calibrated at a {self.gap_mm} mm "
+                f"gap and do not move to {gap_mm} mm; calibrate at that gap, or use "
+                "the model without maps"
+            )
         k = 2.0 * np.pi / self.pitch_mm
         t = self.terms
         decay = np.exp(-k * np.hypot(t[:, 0], t[:, 2]) * (float(gap_mm) - self.gap_mm))
@@ -222,8 +225,7 @@ class FieldModel:
                 "sensors": {
                     s.id: {
                         "origin_mm": rm.origin_mm[si].tolist(),
-                        "coef_v": {AXES[j]: rm.coef[si, j].tolist()
-                                   for j in _world_components(s.axes)},
+                        "coef_v": {AXES[j]: rm.coef[si, j].tolist() for j in _world_components(s.axes)},
                     }
                     for si, s in enumerate(lay.sensors)
                 },
@@ -255,8 +257,7 @@ class FieldModel:
             for j in _world_components(s.axes):
                 vals = entry.get(AXES[j])
                 if vals is None or len(vals) != n_t:
-                    raise FormatError(
-                        f"coefficients_v.{s.id}.{AXES[j]}: expected {n_t} numbers", path=path)
+                    raise FormatError(f"coefficients_v.{s.id}.{AXES[j]}: expected {n_t} numbers", path=path)
                 coef[si, j] = vals
         offset = _per_channel(doc, "offset_v", lay, path)
         noise = _per_channel(doc, "noise_v", lay, path)
@@ -265,11 +266,18 @@ class FieldModel:
         except (KeyError, StopIteration, TypeError, ValueError) as exc:
             if isinstance(exc, FormatError):
                 raise
-            raise FormatError(f"residual_map: damaged ({type(exc).__name__}: {exc})",
-                              path=path) from None
-        return cls(layout=lay, basis=basis, harmonics=harmonics, coef=coef, offset_v=offset,
-                   noise_v=noise, gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
-                   fit_info=doc.get("fit", {}), residual_map=rmap)
+            raise FormatError(f"residual_map: damaged ({type(exc).__name__}: {exc})", path=path) from None
+        return cls(
+            layout=lay,
+            basis=basis,
+            harmonics=harmonics,
+            coef=coef,
+            offset_v=offset,
+            noise_v=noise,
+            gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
+            fit_info=doc.get("fit", {}),
+            residual_map=rmap,
+        )
 
 
 def _residual_map(doc, lay, path):

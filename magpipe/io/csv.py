@@ -35,7 +35,7 @@ from ..errors import FormatError, InputError
 __all__ = ["CsvSource", "sniff", "to_float", "NULL_VALUES"]
 
 NULL_VALUES = ["", "NA", "N/A", "n/a", "na", "null", "NULL", "Null", "None", "none", "#N/A"]
-BLOCK_BYTES = 1 << 20        # Arrow block: ~40 MB of Arrow memory; bigger is no faster
+BLOCK_BYTES = 1 << 20  # Arrow block: ~40 MB of Arrow memory; bigger is no faster
 MAX_LINE_BYTES = BLOCK_BYTES  # a longer line is refused (Arrow could not parse it either)
 _SAMPLE_LINES = 50
 _DELIMS = (",", ";", "\t")
@@ -58,14 +58,19 @@ def _decode_head(head, eof, label):
     nul = head.find(b"\x00")
     if nul >= 0:
         line = head.count(b"\n", 0, nul) + 1
-        raise FormatError(f"binary data, not CSV text (a NUL byte on line {line}); "
-                          "expected a CSV, Parquet or MCAP file", path=label)
+        raise FormatError(
+            f"binary data, not CSV text (a NUL byte on line {line}); expected a CSV, Parquet or MCAP file",
+            path=label,
+        )
     end = min((i for i in (head.find(b"\n"), head.find(b"\r")) if i >= 0), default=len(head))
     try:
         codecs.getincrementaldecoder("utf-8")().decode(head[:end], final=eof or end < len(head))
     except UnicodeDecodeError as exc:
-        raise FormatError(f"not UTF-8 text (byte 0x{head[exc.start]:02x} at offset {exc.start}"
-                          "); expected a CSV, Parquet or MCAP file", path=label) from None
+        raise FormatError(
+            f"not UTF-8 text (byte 0x{head[exc.start]:02x} at offset {exc.start}"
+            "); expected a CSV, Parquet or MCAP file",
+            path=label,
+        ) from None
     text = head.decode("utf-8", errors="replace")
     return text[1:] if text.startswith("\ufeff") else text
 
@@ -89,17 +94,14 @@ def sniff(head, eof, label="<csv>"):
     lines = re.split(r"\r\n|\r|\n", text)
     if not eof:
         if len(lines) < 2:
-            raise FormatError(f"no line break in the first {len(head)} bytes; not a CSV file",
-                              path=label)
-        lines.pop()                                     # a partial line
+            raise FormatError(f"no line break in the first {len(head)} bytes; not a CSV file", path=label)
+        lines.pop()  # a partial line
     if not text.strip():
-        raise FormatError("empty file; expected a CSV header row, or a Parquet or MCAP file",
-                          path=label)
+        raise FormatError("empty file; expected a CSV header row, or a Parquet or MCAP file", path=label)
     header = lines[0]
     if not header.strip():
-        raise FormatError("line 1 is blank; expected a header row naming the columns",
-                          path=label)
-    sample = [ln for ln in lines[1:_SAMPLE_LINES + 1] if ln.strip()]
+        raise FormatError("line 1 is blank; expected a header row naming the columns", path=label)
+    sample = [ln for ln in lines[1 : _SAMPLE_LINES + 1] if ln.strip()]
 
     best, best_score = None, (-1.0, 0)
     for d in _DELIMS:
@@ -114,25 +116,28 @@ def sniff(head, eof, label="<csv>"):
         fit = sum(len(ln.split()) == n_ws for ln in sample) / len(sample) if sample else 1.0
         if fit > best_score[0]:
             best, best_score = None, (fit, n_ws)
-    delim = best if best_score[0] >= 0 else ","          # one column: let the caller complain
+    delim = best if best_score[0] >= 0 else ","  # one column: let the caller complain
 
     names = [c.strip() for c in _split(header, delim)]
     if names and all(_is_number(c) for c in names):
-        raise FormatError(f"line 1 must be a header row naming the columns (e.g. t_s,A_x,...); "
-                          f"got numbers: {_clip(header)!r}", path=label)
+        raise FormatError(
+            f"line 1 must be a header row naming the columns (e.g. t_s,A_x,...); "
+            f"got numbers: {_clip(header)!r}",
+            path=label,
+        )
     names = [c or f"(column {i + 1})" for i, c in enumerate(names)]
     seen = set()
     for c in names:
         if c in seen:
-            raise FormatError(f"duplicate column name {c!r} in the header (line 1)",
-                              path=label, column=c)
+            raise FormatError(f"duplicate column name {c!r} in the header (line 1)", path=label, column=c)
         seen.add(c)
 
     decimal_comma = False
     if delim != ",":
         cells = [c.strip() for ln in sample for c in _split(ln, delim)]
-        decimal_comma = (any(_DEC_COMMA.match(c) for c in cells)
-                         and not any(_DEC_POINT.match(c) for c in cells))
+        decimal_comma = any(_DEC_COMMA.match(c) for c in cells) and not any(
+            _DEC_POINT.match(c) for c in cells
+        )
     return delim, decimal_comma, names
 
 
@@ -174,9 +179,12 @@ def to_float(arr, rows, column, label, decimal_comma=False, line_offset=None):
             i = _first_bad(arr)
             row = int(rows[i])
             where = f" (line {row + line_offset})" if line_offset is not None else ""
-            raise InputError(f"expected a number or an empty cell; got "
-                             f"{_clip(original[i].as_py())!r}{where}",
-                             path=label, row=row, column=column) from None
+            raise InputError(
+                f"expected a number or an empty cell; got {_clip(original[i].as_py())!r}{where}",
+                path=label,
+                row=row,
+                column=column,
+            ) from None
     return out.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
 
 
@@ -215,8 +223,10 @@ class _SpacesToTabs(io.RawIOBase):
                 cut = data.rfind(b"\n") + 1
                 if cut == 0:
                     if len(data) > MAX_LINE_BYTES:
-                        raise FormatError(f"a line longer than {MAX_LINE_BYTES >> 20} MiB; "
-                                          "not a CSV file?", path=self._label)
+                        raise FormatError(
+                            f"a line longer than {MAX_LINE_BYTES >> 20} MiB; not a CSV file?",
+                            path=self._label,
+                        )
                     self._carry = data
                     continue
                 text, self._carry = data[:cut], data[cut:]
@@ -224,7 +234,7 @@ class _SpacesToTabs(io.RawIOBase):
             self._out = b"\n".join(b"\t".join(ln.split()) for ln in text.split(b"\n"))
             self._pos = 0
         n = min(len(buf), len(self._out) - self._pos)
-        buf[:n] = self._out[self._pos:self._pos + n]
+        buf[:n] = self._out[self._pos : self._pos + n]
         self._pos += n
         return n
 
@@ -275,19 +285,26 @@ class CsvSource:
         if m:
             line, expected, got = (int(g) for g in m.groups())
             column = self.names[got] if got < min(expected, len(self.names)) else None
-            spaces = ": only spaces" if not msg[m.end():].strip() else ""
-            return FormatError(f"expected {expected} fields like the header; got {got} "
-                               f"(line {line}{spaces})", path=self.label, row=line - 1,
-                               column=column)
+            spaces = ": only spaces" if not msg[m.end() :].strip() else ""
+            return FormatError(
+                f"expected {expected} fields like the header; got {got} (line {line}{spaces})",
+                path=self.label,
+                row=line - 1,
+                column=column,
+            )
         m = _ARROW_CELL.search(msg)
         if m and "UTF8" in msg:
             col, line = int(m.group(1)), int(m.group(2))
-            return FormatError(f"not UTF-8 text (line {line}); a CSV file must be UTF-8",
-                               path=self.label, row=line - 1,
-                               column=self.names[col] if col < len(self.names) else None)
+            return FormatError(
+                f"not UTF-8 text (line {line}); a CSV file must be UTF-8",
+                path=self.label,
+                row=line - 1,
+                column=self.names[col] if col < len(self.names) else None,
+            )
         if "straddl" in msg:
-            return FormatError(f"a line longer than {BLOCK_BYTES >> 20} MiB; not a CSV file?",
-                               path=self.label)
+            return FormatError(
+                f"a line longer than {BLOCK_BYTES >> 20} MiB; not a CSV file?", path=self.label
+            )
         return FormatError(f"unreadable CSV ({msg[:100]})", path=self.label)
 
     def batches(self, wanted, batch_rows=None, required=()):
@@ -311,18 +328,21 @@ class CsvSource:
         import pyarrow.compute as pc
         import pyarrow.csv as pcsv
 
-        ropt = pcsv.ReadOptions(use_threads=False, block_size=BLOCK_BYTES,
-                                column_names=self.names, skip_rows=1)
+        ropt = pcsv.ReadOptions(
+            use_threads=False, block_size=BLOCK_BYTES, column_names=self.names, skip_rows=1
+        )
         # blank lines stay rows (all null, dropped below) so that row N is line N+1
         popt = pcsv.ParseOptions(delimiter=self._delim or "\t", ignore_empty_lines=False)
-        copt = pcsv.ConvertOptions(include_columns=wanted,
-                                   column_types={c: pa.string() for c in wanted},
-                                   null_values=NULL_VALUES, strings_can_be_null=True,
-                                   quoted_strings_can_be_null=True)
+        copt = pcsv.ConvertOptions(
+            include_columns=wanted,
+            column_types={c: pa.string() for c in wanted},
+            null_values=NULL_VALUES,
+            strings_can_be_null=True,
+            quoted_strings_can_be_null=True,
+        )
         done = 0
         try:
-            reader = pcsv.open_csv(src, read_options=ropt, parse_options=popt,
-                                   convert_options=copt)
+            reader = pcsv.open_csv(src, read_options=ropt, parse_options=popt, convert_options=copt)
             for batch in reader:
                 n = batch.num_rows
                 if n == 0:
@@ -340,8 +360,10 @@ class CsvSource:
                         arrays = [pc.filter(a, keep) for a in arrays]
                         rows = rows[~blank]
                         self.blank_rows += int(blank.sum())
-                cols = {c: to_float(a, rows, c, self.label, self._decimal_comma, 1)
-                        for c, a in zip(wanted, arrays, strict=True)}
+                cols = {
+                    c: to_float(a, rows, c, self.label, self._decimal_comma, 1)
+                    for c, a in zip(wanted, arrays, strict=True)
+                }
                 yield rows, cols
         except (pa.ArrowException, OSError) as exc:
             raise self._arrow_error(exc) from None

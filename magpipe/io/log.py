@@ -54,8 +54,13 @@ class Log:
         return np.stack([self.reference["x_mm"], self.reference["y_mm"], th], axis=1)
 
     def slice(self, sl):
-        return Log(self.t_s[sl], self.readings_v[sl], self.layout,
-                   {k: v[sl] for k, v in self.reference.items()}, self.meta)
+        return Log(
+            self.t_s[sl],
+            self.readings_v[sl],
+            self.layout,
+            {k: v[sl] for k, v in self.reference.items()},
+            self.meta,
+        )
 
 
 def _open(path):
@@ -91,15 +96,17 @@ def iter_log(path, batch_rows=1 << 20):
 def _check_time(t, last_t, row0, path):
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
-        raise FormatError(f"t_s must be finite; got {t[bad[0]]}", path=path,
-                          row=row0 + bad[0] + 1, column="t_s")
+        raise FormatError(
+            f"t_s must be finite; got {t[bad[0]]}", path=path, row=row0 + bad[0] + 1, column="t_s"
+        )
     d = np.diff(np.concatenate([[last_t], t]))
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = bad[0]
         prev = last_t if i == 0 else t[i - 1]
-        raise FormatError(f"t_s must increase; got {t[i]!r} after {prev!r}", path=path,
-                          row=row0 + i + 1, column="t_s")
+        raise FormatError(
+            f"t_s must increase; got {t[i]!r} after {prev!r}", path=path, row=row0 + i + 1, column="t_s"
+        )
 
 
 def read_log(path):
@@ -142,8 +149,7 @@ def write_log(path, log_or_t, readings_v=None, layout=None, reference=None, meta
     if isinstance(log_or_t, Log):
         lg = log_or_t
         t, readings_v, layout, reference = lg.t_s, lg.readings_v, lg.layout, lg.reference
-        meta = {**{k: v for k, v in lg.meta.items() if k not in ("format", "layout")},
-                **(meta or {})}
+        meta = {**{k: v for k, v in lg.meta.items() if k not in ("format", "layout")}, **(meta or {})}
     else:
         t = log_or_t
     with LogWriter(path, layout, meta) as w:

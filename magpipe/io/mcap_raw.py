@@ -34,7 +34,7 @@ from ..errors import FormatError
 __all__ = ["McapSource", "LOG_TIME", "MAGIC"]
 
 MAGIC = b"\x89MCAP0\r\n"
-LOG_TIME = "(log_time)"   # the pseudo-column of message log times, int64 ns
+LOG_TIME = "(log_time)"  # the pseudo-column of message log times, int64 ns
 _MISSING = object()
 
 
@@ -83,8 +83,8 @@ class McapSource:
 
         self.label = label
         self.topic = topic
-        self.skipped = 0          # messages of other encodings
-        self._topics = {}         # topic -> encoding seen
+        self.skipped = 0  # messages of other encodings
+        self._topics = {}  # topic -> encoding seen
         self._n = 0
         limit = max(int(size), 64) if size else 1 << 30
         reader = NonSeekingReader(stream, validate_crcs=True, record_size_limit=limit)
@@ -107,8 +107,9 @@ class McapSource:
             except Exception as exc:  # the mcap parser raises struct, zstd, Key, Unicode... errors
                 msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
                 after = f" after message {self._n}" if self._n else ""
-                raise FormatError(f"damaged or truncated MCAP file{after} ({_clip(msg, 80)})",
-                                  path=self.label) from None
+                raise FormatError(
+                    f"damaged or truncated MCAP file{after} ({_clip(msg, 80)})", path=self.label
+                ) from None
             yield item
 
     def _json_messages(self):
@@ -121,11 +122,15 @@ class McapSource:
             try:
                 doc = json.loads(message.data)
             except (ValueError, RecursionError) as exc:
-                raise FormatError(f"message is not JSON ({_clip(str(exc), 60)})",
-                                  path=self.label, row=self._n) from None
+                raise FormatError(
+                    f"message is not JSON ({_clip(str(exc), 60)})", path=self.label, row=self._n
+                ) from None
             if not isinstance(doc, dict):
-                raise FormatError(f"expected a JSON object per message; got "
-                                  f"{type(doc).__name__}", path=self.label, row=self._n)
+                raise FormatError(
+                    f"expected a JSON object per message; got {type(doc).__name__}",
+                    path=self.label,
+                    row=self._n,
+                )
             yield doc, message.log_time, channel.topic
 
     @property
@@ -151,9 +156,13 @@ class McapSource:
         first = self._first[0]
         for f in fields:
             if _get(first, self._fields.get(f, (f,))) is _MISSING:
-                raise FormatError(f"no field {f} in the first JSON message (its fields: "
-                                  f"{_clip(', '.join(self.names), 120)})",
-                                  path=self.label, row=1, column=f)
+                raise FormatError(
+                    f"no field {f} in the first JSON message (its fields: "
+                    f"{_clip(', '.join(self.names), 120)})",
+                    path=self.label,
+                    row=1,
+                    column=f,
+                )
         paths = [self._fields[f] for f in fields]
         optional = [f not in required for f in fields]
         n_optional = sum(optional)
@@ -177,20 +186,30 @@ class McapSource:
                     pass
                 elif v is None or v is _MISSING:
                     if not optional[j]:
-                        raise FormatError(f"the time field {fields[j]} is "
-                                          f"{'null' if v is None else 'missing'}",
-                                          path=self.label, row=row0 + n, column=fields[j])
+                        raise FormatError(
+                            f"the time field {fields[j]} is {'null' if v is None else 'missing'}",
+                            path=self.label,
+                            row=row0 + n,
+                            column=fields[j],
+                        )
                     absent += v is _MISSING
                     v = None
                 else:
-                    raise FormatError(f"expected a number or null; got {_clip(json.dumps(v))}",
-                                      path=self.label, row=row0 + n, column=fields[j])
+                    raise FormatError(
+                        f"expected a number or null; got {_clip(json.dumps(v))}",
+                        path=self.label,
+                        row=row0 + n,
+                        column=fields[j],
+                    )
                 values[j].append(v)
             if n_optional and absent == n_optional:
                 used = ", ".join(f for f, o in zip(fields, optional, strict=True) if o)
-                raise FormatError(f"message on topic {topic} has none of the fields {used}; "
-                                  "give the topic of the Hall samples",
-                                  path=self.label, row=row0 + n)
+                raise FormatError(
+                    f"message on topic {topic} has none of the fields {used}; "
+                    "give the topic of the Hall samples",
+                    path=self.label,
+                    row=row0 + n,
+                )
             times.append(log_time)
             if n == batch_rows:
                 yield self._emit(row0, n, fields, values, times, wanted)
@@ -208,12 +227,13 @@ class McapSource:
                 cols[f] = np.array(vals, dtype=np.float64)
             except OverflowError:
                 i = next(i for i, v in enumerate(vals) if v is not None and abs(v) > 1e308)
-                raise FormatError("number too large for float64", path=self.label,
-                                  row=row0 + i + 1, column=f) from None
+                raise FormatError(
+                    "number too large for float64", path=self.label, row=row0 + i + 1, column=f
+                ) from None
         if LOG_TIME in wanted:
             try:
                 cols[LOG_TIME] = np.array(times, dtype=np.int64)
-            except OverflowError:    # log times past 2**63 ns: only a damaged file has them
+            except OverflowError:  # log times past 2**63 ns: only a damaged file has them
                 cols[LOG_TIME] = np.array(times, dtype=np.float64)
         return np.arange(row0 + 1, row0 + n + 1, dtype=np.int64), cols
 

@@ -65,8 +65,7 @@ class TableWriter:
 
         if self._writer is None:
             self._schema = _schema(columns, self.meta)
-            self._writer = pq.ParquetWriter(str(self._tmp), self._schema,
-                                            compression=self.compression)
+            self._writer = pq.ParquetWriter(str(self._tmp), self._schema, compression=self.compression)
         arrays = [pa.array(np.asarray(columns[f.name]), type=f.type) for f in self._schema]
         self._writer.write_table(pa.Table.from_arrays(arrays, schema=self._schema))
         self.rows += len(arrays[0]) if arrays else 0
@@ -121,8 +120,7 @@ def open_table(path, expected_format=None):
         except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
             raise FormatError("damaged magpipe metadata in the Parquet footer", path=path) from None
         if not isinstance(meta, dict):
-            raise FormatError("damaged magpipe metadata in the Parquet footer: not a JSON object",
-                              path=path)
+            raise FormatError("damaged magpipe metadata in the Parquet footer: not a JSON object", path=path)
     raw_footer = (pf.metadata.metadata or {}).get(FOOTER_KEY)
     if raw_footer is not None:
         try:
@@ -134,9 +132,8 @@ def open_table(path, expected_format=None):
         got = meta.get("format")
         fmts = (expected_format,) if isinstance(expected_format, str) else tuple(expected_format)
         if got not in fmts:
-            raise FormatError(
-                f"expected a {' or '.join(fmts)} file; got {got or 'a Parquet file without magpipe metadata'}",
-                path=path)
+            got = got or "a Parquet file without magpipe metadata"
+            raise FormatError(f"expected a {' or '.join(fmts)} file; got {got}", path=path)
     return pf, meta
 
 
@@ -162,11 +159,11 @@ def iter_batches(pf, columns, path, batch_rows=1 << 20):
                     out[name] = col.to_numpy(zero_copy_only=False).astype(bool)
                 elif pa.types.is_integer(t) or pa.types.is_floating(t):
                     arr = col.to_numpy(zero_copy_only=False)
-                    out[name] = arr if pa.types.is_integer(t) and col.null_count == 0 \
-                        else arr.astype(np.float64)
+                    out[name] = (
+                        arr if pa.types.is_integer(t) and col.null_count == 0 else arr.astype(np.float64)
+                    )
                 else:
-                    raise FormatError(f"expected a numeric column; got {t}", path=path,
-                                      column=name)
+                    raise FormatError(f"expected a numeric column; got {t}", path=path, column=name)
             yield out
     except (pa.ArrowInvalid, pa.ArrowException, OSError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__

@@ -98,8 +98,9 @@ class SolverSettings:
         s[C.S_THETA_RANGE] = self.theta_range_rad
         s[C.S_ACQ_GRID] = self.acq_grid
         s[C.S_ACCEL_STD] = self.accel_std_mm_s2
-        s[C.S_ANG_ACCEL_STD] = (self.accel_std_mm_s2 / 100.0 if self.ang_accel_std_rad_s2 is None
-                                else self.ang_accel_std_rad_s2)
+        s[C.S_ANG_ACCEL_STD] = (
+            self.accel_std_mm_s2 / 100.0 if self.ang_accel_std_rad_s2 is None else self.ang_accel_std_rad_s2
+        )
         s[C.S_UKF_ALPHA] = self.ukf_alpha
         s[C.S_UKF_BETA] = self.ukf_beta
         s[C.S_UKF_KAPPA] = self.ukf_kappa
@@ -131,15 +132,16 @@ class Solver:
     def init_carry(self, model, settings):
         return np.zeros(self.carry_size)
 
-    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                  events):
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
         raise NotImplementedError
 
     def check(self, model, settings):
         """Raise InputError where the solver cannot serve this model and settings."""
         if settings.estimate_amplitude:
-            raise InputError(f"--estimate-amplitude is a state of the Kalman filters; "
-                             f"the {self.name} solver does not take it")
+            raise InputError(
+                f"--estimate-amplitude is a state of the Kalman filters; "
+                f"the {self.name} solver does not take it"
+            )
 
 
 REGISTRY = {
@@ -157,5 +159,3 @@ def get_solver(name):
         raise InputError(f"solver must be one of {', '.join(REGISTRY)}; got {name!r}")
     mod, cls = REGISTRY[name].split(":")
     return getattr(importlib.import_module(mod), cls)()
-
-

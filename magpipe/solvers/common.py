@@ -189,8 +189,11 @@ def inverse_diag(a, n, out):
     c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]
     c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]
     c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-    det = a[0, 0] * c00 - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0]) \
+    det = (
+        a[0, 0] * c00
+        - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
         + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0])
+    )
     if not _pivot_ok(det, abs(a[0, 0] * a[1, 1] * a[2, 2])):
         out[0] = np.inf
         out[1] = np.inf
@@ -202,20 +205,19 @@ def inverse_diag(a, n, out):
 
 
 @njit(cache=True)
-def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside,
-                    ws):
+def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws):
     """Refine ``pose`` in place by Levenberg-Marquardt-damped Gauss-Newton.
 
     Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
     returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
     """
-    return gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac,
-                             outside, ws, False)
+    return gauss_newton_core(
+        v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, False
+    )
 
 
 @njit(cache=True)
-def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside,
-                      ws, have_h):
+def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, have_h):
     """:func:`gauss_newton_ws`; with ``have_h`` the caller has h, jac at ``pose`` already.
 
     Converged when a step is below ``tol_mm``, or when the error a Gauss-Newton step
@@ -231,8 +233,25 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
     lam = 0.0
     k_curv = 2.0 * m[6]
     if not have_h:
-        predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                   m[11], h, jac, outside, ws)
+        predict_ws(
+            pose,
+            m[0],
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            m[11],
+            h,
+            jac,
+            outside,
+            ws,
+        )
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
@@ -251,8 +270,25 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
             s = abs(step[i]) * (100.0 if i == 2 else 1.0)  # 1 mrad ~ 0.1 mm at 100 mm
             if s > smax:
                 smax = s
-        predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                m[11], h, jac, outside, ws)
+        predict_ws(
+            trial,
+            m[0],
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            m[11],
+            h,
+            jac,
+            outside,
+            ws,
+        )
         c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):
             for i in range(3):
@@ -266,8 +302,25 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
                 break
         else:
             lam = 1e-2 if lam == 0.0 else lam * 10.0
-            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside, ws)
+            predict_ws(
+                pose,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6],
+                m[7],
+                m[8],
+                m[9],
+                m[10],
+                m[11],
+                h,
+                jac,
+                outside,
+                ws,
+            )
             cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
             if lam > 1e8 or smax < tol_mm:
                 converged = smax < tol_mm
@@ -276,8 +329,25 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
 
 
 @njit(cache=True)
-def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
-               grid_n, pitch, huber, m, h, jac, outside, best_pose, ws):
+def acquire_ws(
+    v,
+    inv_var,
+    use,
+    n_dof,
+    theta_fixed,
+    center_x,
+    center_y,
+    theta_range,
+    grid_n,
+    pitch,
+    huber,
+    m,
+    h,
+    jac,
+    outside,
+    best_pose,
+    ws,
+):
     """Global search over one pitch (and theta): coarse grid, then Gauss-Newton from the best.
 
     The pose found is shifted by whole pitches to lie nearest (center_x, center_y).
@@ -296,8 +366,25 @@ def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_ra
                 pose[0] = center_x + pitch * (ix / grid_n - 0.5)
                 pose[1] = center_y + pitch * (iy / grid_n - 0.5)
                 pose[2] = th
-                predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
-                        m[10], m[11], h, jac, outside, ws)
+                predict_ws(
+                    pose,
+                    m[0],
+                    m[1],
+                    m[2],
+                    m[3],
+                    m[4],
+                    m[5],
+                    m[6],
+                    m[7],
+                    m[8],
+                    m[9],
+                    m[10],
+                    m[11],
+                    h,
+                    jac,
+                    outside,
+                    ws,
+                )
                 c, _ = weighted_cost(v, h, inv_var, use)
                 worst = 0
                 for q in range(1, n_keep):
@@ -315,8 +402,7 @@ def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_ra
             continue
         for i in range(3):
             pose[i] = keep_pose[q, i]
-        c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac,
-                                  outside, ws)
+        c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac, outside, ws)
         # fold into the pitch nearest the centre; a model with residual maps is not
         # periodic, so refine again where the fold moved the pose
         sx = pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
@@ -325,8 +411,9 @@ def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_ra
             pose[0] -= sx
             pose[1] -= sy
             if m[8].shape[2] > 0:
-                c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h,
-                                          jac, outside, ws)
+                c, _, _ = gauss_newton_ws(
+                    v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac, outside, ws
+                )
         ref_cost[q] = c
         for i in range(3):
             ref_pose[q, i] = pose[i]
@@ -345,8 +432,7 @@ def acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_ra
         dx -= pitch * np.floor(dx / pitch + 0.5)
         dy -= pitch * np.floor(dy / pitch + 0.5)
         dth = abs(ref_pose[q, 2] - ref_pose[b, 2]) * 100.0
-        if (np.hypot(dx, dy) > pitch / 20.0 or dth > pitch / 20.0) and \
-                ref_cost[q] - ref_cost[b] < 4.0:
+        if (np.hypot(dx, dy) > pitch / 20.0 or dth > pitch / 20.0) and ref_cost[q] - ref_cost[b] < 4.0:
             ambiguous = True
     return ref_cost[b], ambiguous
 
@@ -366,14 +452,46 @@ def select_channels(v, use):
 def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside):
     """:func:`gauss_newton_ws` with its own work array."""
     ws = workspace(m[0].shape[0], m[7])
-    return gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac,
-                           outside, ws)
+    return gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws)
 
 
 @njit(cache=True)
-def acquire(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
-            grid_n, pitch, huber, m, h, jac, outside, best_pose):
+def acquire(
+    v,
+    inv_var,
+    use,
+    n_dof,
+    theta_fixed,
+    center_x,
+    center_y,
+    theta_range,
+    grid_n,
+    pitch,
+    huber,
+    m,
+    h,
+    jac,
+    outside,
+    best_pose,
+):
     """:func:`acquire_ws` with its own work array."""
     ws = workspace(m[0].shape[0], m[7])
-    return acquire_ws(v, inv_var, use, n_dof, theta_fixed, center_x, center_y, theta_range,
-                      grid_n, pitch, huber, m, h, jac, outside, best_pose, ws)
+    return acquire_ws(
+        v,
+        inv_var,
+        use,
+        n_dof,
+        theta_fixed,
+        center_x,
+        center_y,
+        theta_range,
+        grid_n,
+        pitch,
+        huber,
+        m,
+        h,
+        jac,
+        outside,
+        best_pose,
+        ws,
+    )

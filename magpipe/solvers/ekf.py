@@ -25,7 +25,7 @@ class EKF(Solver):
         """Accept estimate_amplitude (a state of this filter); see :func:`check_kalman`."""
         check_kalman(self.name, model, settings)
 
-    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                  events):
-        return kalman_batch(MODE_EKF, t_s, readings_v, inv_var, arrays, settings_arr, carry,
-                            out, rejected, events)
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+        return kalman_batch(
+            MODE_EKF, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
+        )

@@ -11,8 +11,6 @@ class GLSDC(Solver):
     description = "Gaussian least-squares differential correction with scale alpha (Kawato-Kim)"
     carry_size = CARRY_SIZE
 
-    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                  events):
-        ls_track(MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out,
-                 rejected, events)
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+        ls_track(MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events)
         return carry

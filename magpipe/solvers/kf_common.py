@@ -27,8 +27,16 @@ from ..field.kernels import predict_ws, workspace
 from . import common as C
 from .common import acquire_ws, gauss_newton_ws, normal_equations
 
-__all__ = ["CARRY_SIZE", "MODE_EKF", "MODE_UKF", "NX_MAX", "amplitude_arrays", "check_kalman",
-           "kalman_batch", "kf_track"]
+__all__ = [
+    "CARRY_SIZE",
+    "MODE_EKF",
+    "MODE_UKF",
+    "NX_MAX",
+    "amplitude_arrays",
+    "check_kalman",
+    "kalman_batch",
+    "kf_track",
+]
 
 MODE_EKF = 0
 MODE_UKF = 1
@@ -64,7 +72,7 @@ def amplitude_arrays(arrays):
     terms = arrays.terms
     if terms[0, 0] < 0:  # dense product form: coef[..., a * L + b], x function a
         nl = int(terms[0, 1])
-        in_x = np.repeat((terms[1:nl + 1, 0] > 0).astype(np.float64), nl)
+        in_x = np.repeat((terms[1 : nl + 1, 0] > 0).astype(np.float64), nl)
     else:
         in_x = (terms[:, 0] > 0).astype(np.float64)
     zero = np.zeros_like(arrays.offset)
@@ -80,24 +88,24 @@ def check_kalman(name, model, settings):
     neither, so it is refused with one.
     """
     if settings.estimate_amplitude and model.residual_map is not None:
-        raise InputError(f"--estimate-amplitude scales the Fourier model's X and Y parts; "
-                         f"the model has a residual map, which the {name} solver cannot "
-                         f"scale (use a model without one)")
+        raise InputError(
+            f"--estimate-amplitude scales the Fourier model's X and Y parts; "
+            f"the model has a residual map, which the {name} solver cannot "
+            f"scale (use a model without one)"
+        )
     if not settings.ukf_alpha > 0:
         raise InputError(f"ukf_alpha must be positive; got {settings.ukf_alpha}")
     if settings.estimate_amplitude and not settings.amp_std >= 0:
         raise InputError(f"amp_std must be non-negative; got {settings.amp_std}")
 
 
-def kalman_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                 events):
+def kalman_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
     """Run :func:`kf_track` on one batch; returns the carry (updated in place)."""
     if settings_arr[C.S_EST_AMP] > 0:
         mx, my = amplitude_arrays(arrays)
     else:
         mx = my = arrays
-    kf_track(mode, t_s, readings_v, inv_var, arrays, mx, my, settings_arr, carry, out, rejected,
-             events)
+    kf_track(mode, t_s, readings_v, inv_var, arrays, mx, my, settings_arr, carry, out, rejected, events)
     return carry
 
 
@@ -218,8 +226,7 @@ def cv_predict(x, p, dof, na, nx, dt, q_lin, q_ang, amp_var):
 # the model evaluations and moments are inlined (numba IR): called through a function
 # boundary they cost the UKF a quarter of its time
 @njit(cache=True, inline="always")
-def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy, outside,
-            ws):
+def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy, outside, ws):
     """Readings ``h`` (C,) in V at state ``x`` and their Jacobian ``hmat`` (C, dof + na).
 
     With gains (na == 2) the readings are offset + gA hX + gB hY (``hx``, ``hy`` keep the
@@ -230,17 +237,68 @@ def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy,
     pose3[2] = x[2] if dof == 3 else theta_fixed
     n_ch = h.shape[0]
     if na == 0:
-        predict_ws(pose3, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                   m[11], h, jac, outside, ws)
+        predict_ws(
+            pose3,
+            m[0],
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            m[11],
+            h,
+            jac,
+            outside,
+            ws,
+        )
         for c in range(n_ch):
             for q in range(dof):
                 hmat[c, q] = jac[c, q]
         return
     # the X and Y parts share the model's geometry, so they share its work array
-    predict_ws(pose3, mx[0], mx[1], mx[2], mx[3], mx[4], mx[5], mx[6], mx[7], mx[8], mx[9],
-               mx[10], mx[11], hx, jac, outside, ws)
-    predict_ws(pose3, my[0], my[1], my[2], my[3], my[4], my[5], my[6], my[7], my[8], my[9],
-               my[10], my[11], hy, jy, outside, ws)
+    predict_ws(
+        pose3,
+        mx[0],
+        mx[1],
+        mx[2],
+        mx[3],
+        mx[4],
+        mx[5],
+        mx[6],
+        mx[7],
+        mx[8],
+        mx[9],
+        mx[10],
+        mx[11],
+        hx,
+        jac,
+        outside,
+        ws,
+    )
+    predict_ws(
+        pose3,
+        my[0],
+        my[1],
+        my[2],
+        my[3],
+        my[4],
+        my[5],
+        my[6],
+        my[7],
+        my[8],
+        my[9],
+        my[10],
+        my[11],
+        hy,
+        jy,
+        outside,
+        ws,
+    )
     ga = x[dof]
     gb = x[dof + 1]
     off = m[3]
@@ -262,8 +320,7 @@ def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
     (readings) and ``w.hmat`` (Jacobian).
     """
     (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, _, _, _, _, _, ws, _, _) = w
-    measure(xlin, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy,
-            outside, ws)
+    measure(xlin, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy, outside, ws)
     nm = dof + na
     n_ch = h0.shape[0]
     for c in range(n_ch):
@@ -304,8 +361,7 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     parts.  Only the 2 dof + 1 points that move the pose evaluate the model: the sums are
     the full sigma-point sums, computed without repeating equal terms.
     """
-    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, lc, sig, ys, hs, hms, ws,
-     pt, lt) = w
+    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, lc, sig, ys, hs, hms, ws, pt, lt) = w
     n_ch = h0.shape[0]
     nm = dof + na
     alpha = st[C.S_UKF_ALPHA]
@@ -332,8 +388,7 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     else:
         repair_cov(p, nx, lc)
     # centre (also the EKF-style Jacobian, used for the posterior residual)
-    measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy,
-            outside, ws)
+    measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy, outside, ws)
     off = m[3]
     for j in range(dof, nm):  # gain columns: the centre's X and Y parts, other gains
         for k in range(2):
@@ -347,8 +402,9 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
             sgn = 1.0 if k == 0 else -1.0
             for q in range(nx):
                 sig[q] = x[q] + sgn * spread * lc[q, j]
-            measure(sig, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy,
-                    jy, outside, ws)
+            measure(
+                sig, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy, outside, ws
+            )
             for c in range(n_ch):
                 ys[2 * j + k, c] = hs[c]
     n_same = nx - nm  # velocity columns: 2 points each that read as the centre
@@ -384,8 +440,7 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
 
 
 @njit(cache=True)
-def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose, cov, keep,
-               ws):
+def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose, cov, keep, ws):
     """Solve one sample globally around (cx, cy) mm: pose (3,) and its covariance (dof, dof).
 
     Global search over one pitch, folded to the pitch nearest (cx, cy), then Gauss-Newton.
@@ -400,11 +455,28 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
     min_ch = int(st[C.S_MIN_CHANNELS])
     max_iter = int(st[C.S_MAX_ITER])
     huber = st[C.S_HUBER]
-    cost, amb = acquire_ws(v, inv_var, use, dof, st[C.S_THETA_FIXED], cx, cy,
-                           st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch, huber, m, h, jac,
-                           outside, pose, ws)
-    cost, iters, _ = gauss_newton_ws(v, inv_var, use, pose, dof, max_iter, st[C.S_TOL_MM], huber,
-                                     m, h, jac, outside, ws)
+    cost, amb = acquire_ws(
+        v,
+        inv_var,
+        use,
+        dof,
+        st[C.S_THETA_FIXED],
+        cx,
+        cy,
+        st[C.S_THETA_RANGE],
+        int(st[C.S_ACQ_GRID]),
+        pitch,
+        huber,
+        m,
+        h,
+        jac,
+        outside,
+        pose,
+        ws,
+    )
+    cost, iters, _ = gauss_newton_ws(
+        v, inv_var, use, pose, dof, max_iter, st[C.S_TOL_MM], huber, m, h, jac, outside, ws
+    )
     n_ch = v.shape[0]
     for c in range(n_ch):
         keep[c] = use[c]
@@ -427,8 +499,9 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
             break
         use[worst] = False
         n_use -= 1
-        cost, it2, _ = gauss_newton_ws(v, inv_var, use, pose, dof, max_iter, st[C.S_TOL_MM],
-                                       huber, m, h, jac, outside, ws)
+        cost, it2, _ = gauss_newton_ws(
+            v, inv_var, use, pose, dof, max_iter, st[C.S_TOL_MM], huber, m, h, jac, outside, ws
+        )
         iters += it2
     if n_use < n0 and cost / max(n_use - dof, 1) > gate:  # dropping did not explain it
         for c in range(n_ch):
@@ -440,8 +513,9 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
         pose[2] = p0t
     pose[0] -= pitch * np.floor((pose[0] - cx) / pitch + 0.5)
     pose[1] -= pitch * np.floor((pose[1] - cy) / pitch + 0.5)
-    predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11],
-               h, jac, outside, ws)
+    predict_ws(
+        pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11], h, jac, outside, ws
+    )
     _, a, _ = normal_equations(v, h, jac, inv_var, use, dof, 0.0)
     scale = max(1.0, cost / max(n_use - dof, 1))
     info = np.zeros((3, 3))
@@ -525,8 +599,7 @@ def _worst(v, inv_var, use, yhat, syy):
 
 
 @njit(cache=True)
-def _innovation(v, inv_var, use, n_use, n_min, gate, ogate, yhat, syy, idx, su, lsu, dinv,
-                white):
+def _innovation(v, inv_var, use, n_use, n_min, gate, ogate, yhat, syy, idx, su, lsu, dinv, white):
     """Factor S and whiten the innovation; drop channels (worst first) while it fails the gates.
 
     The gates: NIS over ``gate`` times the channels, or a normalized innovation over
@@ -567,8 +640,7 @@ def _innovation(v, inv_var, use, n_use, n_min, gate, ogate, yhat, syy, idx, su, 
 def _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use):
     """The model at state x against the used readings: (chi-square, max |r|/sigma, sum r^2)."""
     (pose3, _, _, jac, hx, hy, jy, outside, _, _, _, _, _, _, hs, hms, ws, _, _) = w
-    measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy,
-            outside, ws)
+    measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy, outside, ws)
     chi2 = 0.0
     zmax = 0.0
     ss = 0.0
@@ -582,8 +654,7 @@ def _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use):
 
 
 @njit(cache=True)
-def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, white, kg, amat,
-                tmat, dx, lp):
+def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, white, kg, amat, tmat, dx, lp):
     """x += K nu and the covariance update, K = Pxy S^-1 (Joseph form for the EKF).
 
     With L = chol S and W = L^-1 Pxy^T (rows of ``kg`` hold W^T): K nu = W^T L^-1 nu and
@@ -762,12 +833,27 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     th_fix = st[C.S_THETA_FIXED]
     tol = st[C.S_TOL_MM]
     # work arrays, once per batch
-    w = (np.zeros(3), np.zeros(n_ch), np.zeros((n_ch, NM_MAX)), np.zeros((n_ch, 3)),
-         np.zeros(n_ch), np.zeros(n_ch), np.zeros((n_ch, 3)), np.zeros(n_s, dtype=np.int64),
-         np.zeros(n_ch), np.zeros((n_ch, n_ch)), np.zeros((NX_MAX, n_ch)),
-         np.zeros((NX_MAX, NX_MAX)), np.zeros(NX_MAX), np.zeros((2 * NM_MAX, n_ch)),
-         np.zeros(n_ch), np.zeros((n_ch, NM_MAX)), workspace(n_s, m[7]),
-         np.zeros((NX_MAX, NX_MAX)), np.zeros((NX_MAX, NX_MAX)))
+    w = (
+        np.zeros(3),
+        np.zeros(n_ch),
+        np.zeros((n_ch, NM_MAX)),
+        np.zeros((n_ch, 3)),
+        np.zeros(n_ch),
+        np.zeros(n_ch),
+        np.zeros((n_ch, 3)),
+        np.zeros(n_s, dtype=np.int64),
+        np.zeros(n_ch),
+        np.zeros((n_ch, n_ch)),
+        np.zeros((NX_MAX, n_ch)),
+        np.zeros((NX_MAX, NX_MAX)),
+        np.zeros(NX_MAX),
+        np.zeros((2 * NM_MAX, n_ch)),
+        np.zeros(n_ch),
+        np.zeros((n_ch, NM_MAX)),
+        workspace(n_s, m[7]),
+        np.zeros((NX_MAX, NX_MAX)),
+        np.zeros((NX_MAX, NX_MAX)),
+    )
     h0 = w[1]
     hmat = w[2]
     jac = w[3]
@@ -835,8 +921,25 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 pose_out[0] = x[0]
                 pose_out[1] = x[1]
                 pose_out[2] = x[2] if dof == 3 else th_fix
-                predict_ws(pose_out, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9],
-                           m[10], m[11], h_out, j_out, o_out, ws_out)
+                predict_ws(
+                    pose_out,
+                    m[0],
+                    m[1],
+                    m[2],
+                    m[3],
+                    m[4],
+                    m[5],
+                    m[6],
+                    m[7],
+                    m[8],
+                    m[9],
+                    m[10],
+                    m[11],
+                    h_out,
+                    j_out,
+                    o_out,
+                    ws_out,
+                )
             for c in range(n_ch):
                 out_c = (not lock) or o_out[m[4][c]] != 0
                 inv_var[c] = st[C.N_SETTINGS + c] if out_c else inv_var_in[c]
@@ -898,16 +1001,46 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                         ukf_moments(x, p, dof, na, nx, st, m, mx, my, w)
                     else:
                         ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xl)
-                    nu, nis, zmax = _innovation(v, inv_var, use, n_use,
-                                                n_keep if hyp == 1 and it == 0 else n_ch,
-                                                gate, ogate, yhat, syy, idx, su, lsu, dinv,
-                                                white)
+                    nu, nis, zmax = _innovation(
+                        v,
+                        inv_var,
+                        use,
+                        n_use,
+                        n_keep if hyp == 1 and it == 0 else n_ch,
+                        gate,
+                        ogate,
+                        yhat,
+                        syy,
+                        idx,
+                        su,
+                        lsu,
+                        dinv,
+                        white,
+                    )
                     iters += 1
                     if hyp == 0:
                         nis0 = nis
                     n_use = nu
-                    _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv,
-                                white, kg, amat, tmat, dx, lp)
+                    _apply_gain(
+                        mode,
+                        x,
+                        p,
+                        nx,
+                        nm,
+                        nu,
+                        idx,
+                        pxy,
+                        hmat,
+                        inv_var,
+                        lsu,
+                        dinv,
+                        white,
+                        kg,
+                        amat,
+                        tmat,
+                        dx,
+                        lp,
+                    )
                     step = 0.0
                     for q in range(nm):
                         step = max(step, abs(x[q] - xl[q]))
@@ -920,8 +1053,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     accepted = True
                     break
                 # the posterior must explain the readings as the noise does
-                chi2, zpost, res_ss = _posterior(x, dof, na, st, m, mx, my, w, v, inv_var,
-                                                 use)
+                chi2, zpost, res_ss = _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use)
                 if chi2 <= gate * max(nu - dof, 1) and zpost <= ogate:
                     accepted = True
                     break
@@ -975,9 +1107,9 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 for q in range(coef_g.size):
                     coef_g.flat[q] = ga * mx[2].flat[q] + gb * my[2].flat[q]
             mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11])
-            cost, amb, iters, n_use, n_drop = global_fix(v, inv_var, use, n_avail, dof, cx, cy,
-                                                         st, mg, h0, jac, outside, pose, cov,
-                                                         keep, w[16])
+            cost, amb, iters, n_use, n_drop = global_fix(
+                v, inv_var, use, n_avail, dof, cx, cy, st, mg, h0, jac, outside, pose, cov, keep, w[16]
+            )
             if fix > 1:
                 events[C.E_REACQUIRED] += 1
             flags |= C.F_ACQUIRED

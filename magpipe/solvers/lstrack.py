@@ -39,8 +39,9 @@ CARRY_SIZE = 11
 
 
 @njit(cache=True)
-def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac,
-                 outside, ws, have_h=False):
+def glsdc_refine(
+    v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac, outside, ws, have_h=False
+):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
     step = ws[9, 0]
     trial = ws[9, 1]
@@ -49,8 +50,25 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
     a = ws[10]
     a1 = ws[11]
     if not have_h:
-        predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                   m[11], h, jac, outside, ws)
+        predict_ws(
+            pose,
+            m[0],
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            m[11],
+            h,
+            jac,
+            outside,
+            ws,
+        )
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
@@ -62,12 +80,46 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
             trial[i] = pose[i]
         for i in range(n_dof):
             trial[i] += alpha * step[i]
-        predict_ws(trial, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                m[11], h, jac, outside, ws)
+        predict_ws(
+            trial,
+            m[0],
+            m[1],
+            m[2],
+            m[3],
+            m[4],
+            m[5],
+            m[6],
+            m[7],
+            m[8],
+            m[9],
+            m[10],
+            m[11],
+            h,
+            jac,
+            outside,
+            ws,
+        )
         c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 > cost:  # J stopped decreasing: keep the previous pose
-            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside, ws)
+            predict_ws(
+                pose,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6],
+                m[7],
+                m[8],
+                m[9],
+                m[10],
+                m[11],
+                h,
+                jac,
+                outside,
+                ws,
+            )
             converged = True
             break
         done = cost - c1 < tol_j
@@ -85,10 +137,39 @@ def glsdc_refine(v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m,
 @njit(cache=True)
 def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h=False):
     if mode == MODE_GN:
-        return gauss_newton_core(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]),
-                                 st[C.S_TOL_MM], st[C.S_HUBER], m, h, jac, outside, ws, have_h)
-    return glsdc_refine(v, inv_var, use, pose, n_dof, int(st[C.S_MAX_ITER]), st[C.S_ALPHA],
-                        st[C.S_TOL_J], st[C.S_HUBER], m, h, jac, outside, ws, have_h)
+        return gauss_newton_core(
+            v,
+            inv_var,
+            use,
+            pose,
+            n_dof,
+            int(st[C.S_MAX_ITER]),
+            st[C.S_TOL_MM],
+            st[C.S_HUBER],
+            m,
+            h,
+            jac,
+            outside,
+            ws,
+            have_h,
+        )
+    return glsdc_refine(
+        v,
+        inv_var,
+        use,
+        pose,
+        n_dof,
+        int(st[C.S_MAX_ITER]),
+        st[C.S_ALPHA],
+        st[C.S_TOL_J],
+        st[C.S_HUBER],
+        m,
+        h,
+        jac,
+        outside,
+        ws,
+        have_h,
+    )
 
 
 @njit(cache=True)
@@ -172,8 +253,25 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
             pred[2] = st[C.S_THETA_FIXED]
         # channels of sensors outside a residual map weigh with the plain model's residual
         if has_out_noise:
-            predict_ws(pred, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                       m[11], h, jac, outside, ws)
+            predict_ws(
+                pred,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6],
+                m[7],
+                m[8],
+                m[9],
+                m[10],
+                m[11],
+                h,
+                jac,
+                outside,
+                ws,
+            )
             for c in range(n_ch):
                 iv[c] = st[C.N_SETTINGS + c] if outside[m[4][c]] else inv_var_in[c]
         acquired = False
@@ -184,8 +282,25 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
             for q in range(3):
                 pose[q] = pred[q]
             # a gross outlier shows at the prediction already: drop it before it drags the fit
-            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                       m[11], h, jac, outside, ws)
+            predict_ws(
+                pose,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6],
+                m[7],
+                m[8],
+                m[9],
+                m[10],
+                m[11],
+                h,
+                jac,
+                outside,
+                ws,
+            )
             worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
             if worst >= 0 and zmax > 4.0 * outlier_gate and z2 < outlier_gate and n_use > min_ch:
                 use[worst] = False
@@ -193,12 +308,27 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 rejected[worst] += 1
                 n_rej += 1
                 flags |= C.F_REJECTED
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside,
-                                        ws, True)
+            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, True)
         else:
-            cost, ambiguous = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
-                                         st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
-                                         st[C.S_HUBER], m, h, jac, outside, pose, ws)
+            cost, ambiguous = acquire_ws(
+                v,
+                inv_var,
+                use,
+                n_dof,
+                pred[2],
+                pred[0],
+                pred[1],
+                st[C.S_THETA_RANGE],
+                int(st[C.S_ACQ_GRID]),
+                pitch,
+                st[C.S_HUBER],
+                m,
+                h,
+                jac,
+                outside,
+                pose,
+                ws,
+            )
             cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
             acquired = True
         # an outlier left after the fit: reject the worst channel (one per sample at most,
@@ -210,8 +340,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 n_use -= 1
                 rejected[worst] += 1
                 flags |= C.F_REJECTED
-                cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
-                                          outside, ws)
+                cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
                 iters += it2
         # checks: residual against the noise, step against the motion
         dof_left = max(n_use - n_dof, 1)
@@ -222,17 +351,32 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
         limit = 0.0
         if lock:
             dt_last = t[i] - carry[K_T]
-            limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) \
-                + 8.0 * sig + 1e-3
+            limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) + 8.0 * sig + 1e-3
             if carry[K_NPREV] < 2:  # no velocity known yet: any speed up to the limit
                 limit += st[C.S_MAX_SPEED] * dt_last
             if not bad and np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
                 bad = True
         if bad and lock:
             # re-acquire around the prediction and keep whichever explains the readings best
-            c_alt, amb = acquire_ws(v, inv_var, use, n_dof, pred[2], pred[0], pred[1],
-                                 st[C.S_THETA_RANGE], int(st[C.S_ACQ_GRID]), pitch,
-                                 st[C.S_HUBER], m, h, jac, outside, alt, ws)
+            c_alt, amb = acquire_ws(
+                v,
+                inv_var,
+                use,
+                n_dof,
+                pred[2],
+                pred[0],
+                pred[1],
+                st[C.S_THETA_RANGE],
+                int(st[C.S_ACQ_GRID]),
+                pitch,
+                st[C.S_HUBER],
+                m,
+                h,
+                jac,
+                outside,
+                alt,
+                ws,
+            )
             c_alt, it2, _ = _refine(mode, v, inv_var, use, alt, n_dof, st, m, h, jac, outside, ws)
             iters += it2
             events[C.E_REACQUIRED] += 1
@@ -243,8 +387,25 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 cost = c_alt
                 ambiguous = amb
                 jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
-            predict_ws(pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10],
-                    m[11], h, jac, outside, ws)
+            predict_ws(
+                pose,
+                m[0],
+                m[1],
+                m[2],
+                m[3],
+                m[4],
+                m[5],
+                m[6],
+                m[7],
+                m[8],
+                m[9],
+                m[10],
+                m[11],
+                h,
+                jac,
+                outside,
+                ws,
+            )
             normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
             inverse_diag(ws[10], n_dof, diag)
             bad = cost / dof_left > gate

@@ -11,8 +11,6 @@ class NLS(Solver):
     description = "per-sample weighted Gauss-Newton / Levenberg-Marquardt, warm-started"
     carry_size = CARRY_SIZE
 
-    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                  events):
-        ls_track(MODE_GN, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected,
-                 events)
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+        ls_track(MODE_GN, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events)
         return carry
