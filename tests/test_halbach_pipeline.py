@@ -1,0 +1,67 @@
+"""The pipeline on the bundled physical-Halbach logs (sample_data/, made by regenerate.sh).
+
+The field is not the Fourier model: these check that fit, estimate and field-map
+calibration hold up on a field they did not assume, against the simulator's truth.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from magpipe.estimate import estimate_log
+from magpipe.fieldmap import fit_field_map
+from magpipe.fit import fit_log
+from magpipe.io.log import read_log
+from magpipe.solvers.base import SolverSettings
+
+SD = Path(__file__).resolve().parents[1] / "sample_data"
+HARMONICS = (1, 2, 3, 4, 5, 7, 9)
+
+
+def _rms_residual(model, lg):
+    h, _ = model.predict(*lg.ref_pose().T)
+    return np.sqrt(np.nanmean((lg.readings_v - h) ** 2))
+
+
+@pytest.fixture(scope="module")
+def halbach():
+    raster, circle = read_log(SD / "raster.parquet"), read_log(SD / "circle.parquet")
+    models = {hs: fit_log(raster, "full", hs).model for hs in ((1,), (1, 5), (1, 3, 5, 7, 9), HARMONICS)}
+    return raster, circle, models
+
+
+def test_fit_residuals_fall_with_harmonics_and_hold_out(halbach):
+    raster, circle, models = halbach
+    fit_rms = [_rms_residual(m, raster) for m in models.values()]
+    held_rms = [_rms_residual(m, circle) for m in models.values()]
+    assert all(a > b for a, b in zip(fit_rms, fit_rms[1:], strict=False))  # falls as terms are added
+    assert fit_rms[0] > 0.2 and fit_rms[-1] < 0.045  # 240 mV -> ~36 mV: the magnets' own errors remain
+    # on a run the fit never saw, the same ordering and no more than ~1.3x the fit residual
+    assert all(a > b for a, b in zip(held_rms, held_rms[1:], strict=False))
+    assert held_rms[-1] < 1.3 * fit_rms[-1]
+
+
+def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
+    raster, circle, models = halbach
+    base = models[HARMONICS]
+    mapped = fit_field_map(raster, base, step_mm=1.0).model
+    settings = SolverSettings(dof=3)
+    before = estimate_log(circle, base, "nls", settings)
+    after = estimate_log(circle, mapped, "nls", settings)
+
+    def rmse(tr):
+        ok = tr["valid"]
+        ex = tr["x_mm"][ok] - circle.reference["x_mm"][ok]
+        ey = tr["y_mm"][ok] - circle.reference["y_mm"][ok]
+        return 1e3 * np.sqrt(np.mean(ex**2)), 1e3 * np.sqrt(np.mean(ey**2)), ok.mean()
+
+    bx, by, _ = rmse(before)
+    ax, ay, valid = rmse(after)
+    # the README's figures: ~340 / 510 um before, ~22 / 24 um after
+    assert bx > 200 and by > 300
+    assert ax < 40 and ay < 40
+    assert valid > 0.9
+    # no NaN pose marked valid, and the samples outside the maps are flagged and counted
+    assert np.all(np.isfinite(after["x_mm"][after["valid"]]))
+    assert after.meta["stats"]["events"]["outside_map"] > 0
