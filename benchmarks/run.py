@@ -183,7 +183,9 @@ def bench_memory(tmp):
         file=sys.stderr,
     )
     model = Path(tmp) / "m.json"
-    fit_log(read_log_head(log), "separable", (1, 5)).model.save(model)
+    fitlog = Path(tmp) / "big_fit.parquet"
+    simulate("kawato3", fitlog, trajectory="raster", duration_s=60, rate_hz=2000, seed=1)
+    fit_log(fitlog, "separable", (1, 5)).model.save(model)
     code = (
         "import resource, magpipe.estimate as e; "
         f"r = e.estimate({str(log)!r}, {str(model)!r}, {str(Path(tmp) / 't.parquet')!r}, 'nls'); "
@@ -192,12 +194,6 @@ def bench_memory(tmp):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, rate, rss_kb = out.stdout.split()
     return int(n), float(rate), int(rss_kb) / 1024
-
-
-def read_log_head(path, n=400_000):
-    from magpipe.io.log import iter_log
-
-    return next(iter_log(path, n))
 
 
 def main():

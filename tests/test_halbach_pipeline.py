@@ -65,3 +65,38 @@ def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
     # no NaN pose marked valid, and the samples outside the maps are flagged and counted
     assert np.all(np.isfinite(after["x_mm"][after["valid"]]))
     assert after.meta["stats"]["events"]["outside_map"] > 0
+
+
+@pytest.mark.parametrize("solver", ["nls", "ekf"])
+def test_leaving_the_array_edge_and_coming_back(halbach, tmp_path, solver):
+    import pandas as pd
+
+    from magpipe.field.halbach import HalbachConfig
+    from magpipe.simulate import Imperfections, simulate
+
+    raster, _, models = halbach
+    # the sample data's array (12 pitches, half-width ~311 mm) and platen; out past the edge
+    # along x until every sensor is beyond it, then back over the calibrated area
+    t = np.arange(6000) / 600.0
+    x = 50.8 + 440.0 * np.sin(np.pi * t / t[-1]) ** 2
+    traj = tmp_path / "out.csv"
+    pd.DataFrame({"t_s": t, "x_mm": x, "y_mm": 50.8 + 0 * t, "theta_rad": 0 * t}).to_csv(traj, index=False)
+    sim = raster.meta["simulation"]
+    cfg = HalbachConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in sim["halbach"].items()})
+    imp = Imperfections(**sim["imperfections"])
+    log = tmp_path / "out.parquet"
+    simulate("kawato3", log, trajectory=str(traj), field="halbach", halbach=cfg, imperfections=imp, seed=9)
+    lg = read_log(log)
+    # the run starts one pitch from the zero in x and y: say so (the start chooses the pitch)
+    tr = estimate_log(lg, models[HARMONICS], solver, SolverSettings(start_x_mm=50.8, start_y_mm=50.8))
+    valid = tr["valid"]
+    assert np.median(np.abs(tr["x_mm"][:300] - x[:300])) < 1.0
+    err = np.hypot(tr["x_mm"] - x, tr["y_mm"] - lg.reference["y_mm"])
+    assert np.all(np.isfinite(tr["x_mm"][valid]))
+    gone = x > 440  # every sensor 30 mm or more beyond the array's edge
+    assert gone.sum() > 200
+    assert valid[gone].mean() < 0.05  # nothing to measure there, and nothing claimed
+    back = (t > 9.0) & (x < 100)  # over the array again, where the model was fitted
+    assert back.sum() > 100
+    assert valid[back].mean() > 0.9
+    assert np.median(err[back & valid]) < 1.0  # tracking and the period count recovered

@@ -1090,6 +1090,11 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     if not lost:
                         lost = True
                         events[C.E_LOST] += 1
+                        # the motion is unknown from here: hold the last pose rather than
+                        # coast on the velocity (a platen that leaves and comes back would
+                        # otherwise be looked for metres away)
+                        for k in range(dof):
+                            x[dof + na + k] = 0.0
         elif 0 < bad < lost_n:
             fix = 0  # a global fix failed a moment ago: retry every lost_n samples
             bad += 1
