@@ -59,7 +59,7 @@ def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
     bx, by, _ = rmse(before)
     ax, ay, valid = rmse(after)
     # the README's figures: ~340 / 510 um before, ~22 / 24 um after
-    assert bx > 200 and by > 300
+    assert 200 < bx < 600 and 300 < by < 800  # the stated raw error of the best Fourier model
     assert ax < 40 and ay < 40
     assert valid > 0.9
     # no NaN pose marked valid, and the samples outside the maps are flagged and counted
