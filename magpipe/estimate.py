@@ -256,7 +256,7 @@ def _log_batches(log, batch_rows):
         yield log.slice(slice(i, i + batch_rows))
 
 
-def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=1_000_000):
+def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=200_000):
     """Estimate the trajectory of an in-memory :class:`Log`; return a :class:`Trajectory`.
 
     Parameters
@@ -292,7 +292,7 @@ def estimate(
     caltable_outside=None,
     force=False,
     progress=None,
-    batch_rows=1_000_000,
+    batch_rows=200_000,
 ):
     """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
 

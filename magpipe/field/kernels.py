@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["predict", "predict_ws", "workspace", "predict_many", "crlb_info"]
+__all__ = ["predict", "predict_ws", "predict_m", "workspace", "predict_many", "crlb_info"]
 
 
 @njit(cache=True, inline="always")
@@ -326,6 +326,30 @@ def predict(
         map_origin,
         map_step,
         map_shape,
+        h_out,
+        jac_out,
+        outside,
+        ws,
+    )
+
+
+@njit(cache=True, inline="always")  # a call through it costs nothing
+def predict_m(pose, m, h_out, jac_out, outside, ws):
+    """:func:`predict_ws` with the model as one ModelArrays tuple ``m``."""
+    predict_ws(
+        pose,
+        m[0],
+        m[1],
+        m[2],
+        m[3],
+        m[4],
+        m[5],
+        m[6],
+        m[7],
+        m[8],
+        m[9],
+        m[10],
+        m[11],
         h_out,
         jac_out,
         outside,

@@ -104,7 +104,8 @@ def open_table(path, expected_format=None):
     if str(path) == "-":
         raise FormatError("Parquet cannot be read from a pipe here; give a file", path=path)
     try:
-        pf = pq.ParquetFile(str(path))
+        # no pre-buffering: it keeps whole row groups around and memory grows with the file
+        pf = pq.ParquetFile(str(path), pre_buffer=False, buffer_size=1 << 22)
     except FileNotFoundError:
         raise FormatError("no such file", path=path) from None
     except IsADirectoryError:
@@ -151,7 +152,7 @@ def iter_batches(pf, columns, path, batch_rows=1 << 20):
     if missing:
         raise FormatError(f"missing column {missing[0]}", path=path, column=missing[0])
     try:
-        for batch in pf.iter_batches(batch_size=batch_rows, columns=list(columns)):
+        for batch in pf.iter_batches(batch_size=batch_rows, columns=list(columns), use_threads=False):
             out = {}
             for name, col in zip(batch.schema.names, batch.columns, strict=True):
                 t = col.type

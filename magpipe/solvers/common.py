@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..field.kernels import predict_ws, workspace
+from ..field.kernels import predict_m, workspace
 
 # settings indices
 S_DOF = 0
@@ -233,25 +233,7 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
     lam = 0.0
     k_curv = 2.0 * m[6]
     if not have_h:
-        predict_ws(
-            pose,
-            m[0],
-            m[1],
-            m[2],
-            m[3],
-            m[4],
-            m[5],
-            m[6],
-            m[7],
-            m[8],
-            m[9],
-            m[10],
-            m[11],
-            h,
-            jac,
-            outside,
-            ws,
-        )
+        predict_m(pose, m, h, jac, outside, ws)
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
@@ -270,25 +252,7 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
             s = abs(step[i]) * (100.0 if i == 2 else 1.0)  # 1 mrad ~ 0.1 mm at 100 mm
             if s > smax:
                 smax = s
-        predict_ws(
-            trial,
-            m[0],
-            m[1],
-            m[2],
-            m[3],
-            m[4],
-            m[5],
-            m[6],
-            m[7],
-            m[8],
-            m[9],
-            m[10],
-            m[11],
-            h,
-            jac,
-            outside,
-            ws,
-        )
+        predict_m(trial, m, h, jac, outside, ws)
         c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):
             for i in range(3):
@@ -302,25 +266,7 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
                 break
         else:
             lam = 1e-2 if lam == 0.0 else lam * 10.0
-            predict_ws(
-                pose,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6],
-                m[7],
-                m[8],
-                m[9],
-                m[10],
-                m[11],
-                h,
-                jac,
-                outside,
-                ws,
-            )
+            predict_m(pose, m, h, jac, outside, ws)
             cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
             if lam > 1e8 or smax < tol_mm:
                 converged = smax < tol_mm
@@ -366,25 +312,7 @@ def acquire_ws(
                 pose[0] = center_x + pitch * (ix / grid_n - 0.5)
                 pose[1] = center_y + pitch * (iy / grid_n - 0.5)
                 pose[2] = th
-                predict_ws(
-                    pose,
-                    m[0],
-                    m[1],
-                    m[2],
-                    m[3],
-                    m[4],
-                    m[5],
-                    m[6],
-                    m[7],
-                    m[8],
-                    m[9],
-                    m[10],
-                    m[11],
-                    h,
-                    jac,
-                    outside,
-                    ws,
-                )
+                predict_m(pose, m, h, jac, outside, ws)
                 c, _ = weighted_cost(v, h, inv_var, use)
                 worst = 0
                 for q in range(1, n_keep):

@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import InputError
-from ..field.kernels import predict_ws, workspace
+from ..field.kernels import predict_m, workspace
 from . import common as C
 from .common import acquire_ws, gauss_newton_ws, normal_equations
 
@@ -237,68 +237,14 @@ def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy,
     pose3[2] = x[2] if dof == 3 else theta_fixed
     n_ch = h.shape[0]
     if na == 0:
-        predict_ws(
-            pose3,
-            m[0],
-            m[1],
-            m[2],
-            m[3],
-            m[4],
-            m[5],
-            m[6],
-            m[7],
-            m[8],
-            m[9],
-            m[10],
-            m[11],
-            h,
-            jac,
-            outside,
-            ws,
-        )
+        predict_m(pose3, m, h, jac, outside, ws)
         for c in range(n_ch):
             for q in range(dof):
                 hmat[c, q] = jac[c, q]
         return
     # the X and Y parts share the model's geometry, so they share its work array
-    predict_ws(
-        pose3,
-        mx[0],
-        mx[1],
-        mx[2],
-        mx[3],
-        mx[4],
-        mx[5],
-        mx[6],
-        mx[7],
-        mx[8],
-        mx[9],
-        mx[10],
-        mx[11],
-        hx,
-        jac,
-        outside,
-        ws,
-    )
-    predict_ws(
-        pose3,
-        my[0],
-        my[1],
-        my[2],
-        my[3],
-        my[4],
-        my[5],
-        my[6],
-        my[7],
-        my[8],
-        my[9],
-        my[10],
-        my[11],
-        hy,
-        jy,
-        outside,
-        ws,
-    )
+    predict_m(pose3, mx, hx, jac, outside, ws)
+    predict_m(pose3, my, hy, jy, outside, ws)
     ga = x[dof]
     gb = x[dof + 1]
     off = m[3]
@@ -513,9 +459,7 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
         pose[2] = p0t
     pose[0] -= pitch * np.floor((pose[0] - cx) / pitch + 0.5)
     pose[1] -= pitch * np.floor((pose[1] - cy) / pitch + 0.5)
-    predict_ws(
-        pose, m[0], m[1], m[2], m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11], h, jac, outside, ws
-    )
+    predict_m(pose, m, h, jac, outside, ws)
     _, a, _ = normal_equations(v, h, jac, inv_var, use, dof, 0.0)
     scale = max(1.0, cost / max(n_use - dof, 1))
     info = np.zeros((3, 3))
@@ -921,25 +865,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 pose_out[0] = x[0]
                 pose_out[1] = x[1]
                 pose_out[2] = x[2] if dof == 3 else th_fix
-                predict_ws(
-                    pose_out,
-                    m[0],
-                    m[1],
-                    m[2],
-                    m[3],
-                    m[4],
-                    m[5],
-                    m[6],
-                    m[7],
-                    m[8],
-                    m[9],
-                    m[10],
-                    m[11],
-                    h_out,
-                    j_out,
-                    o_out,
-                    ws_out,
-                )
+                predict_m(pose_out, m, h_out, j_out, o_out, ws_out)
             for c in range(n_ch):
                 out_c = (not lock) or o_out[m[4][c]] != 0
                 inv_var[c] = st[C.N_SETTINGS + c] if out_c else inv_var_in[c]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..field.kernels import predict_ws, workspace
+from ..field.kernels import predict_m, workspace
 from . import common as C
 from .common import (
     acquire_ws,
@@ -50,25 +50,7 @@ def glsdc_refine(
     a = ws[10]
     a1 = ws[11]
     if not have_h:
-        predict_ws(
-            pose,
-            m[0],
-            m[1],
-            m[2],
-            m[3],
-            m[4],
-            m[5],
-            m[6],
-            m[7],
-            m[8],
-            m[9],
-            m[10],
-            m[11],
-            h,
-            jac,
-            outside,
-            ws,
-        )
+        predict_m(pose, m, h, jac, outside, ws)
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
     it = 0
     converged = False
@@ -80,46 +62,10 @@ def glsdc_refine(
             trial[i] = pose[i]
         for i in range(n_dof):
             trial[i] += alpha * step[i]
-        predict_ws(
-            trial,
-            m[0],
-            m[1],
-            m[2],
-            m[3],
-            m[4],
-            m[5],
-            m[6],
-            m[7],
-            m[8],
-            m[9],
-            m[10],
-            m[11],
-            h,
-            jac,
-            outside,
-            ws,
-        )
+        predict_m(trial, m, h, jac, outside, ws)
         c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 > cost:  # J stopped decreasing: keep the previous pose
-            predict_ws(
-                pose,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6],
-                m[7],
-                m[8],
-                m[9],
-                m[10],
-                m[11],
-                h,
-                jac,
-                outside,
-                ws,
-            )
+            predict_m(pose, m, h, jac, outside, ws)
             converged = True
             break
         done = cost - c1 < tol_j
@@ -253,25 +199,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
             pred[2] = st[C.S_THETA_FIXED]
         # channels of sensors outside a residual map weigh with the plain model's residual
         if has_out_noise:
-            predict_ws(
-                pred,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6],
-                m[7],
-                m[8],
-                m[9],
-                m[10],
-                m[11],
-                h,
-                jac,
-                outside,
-                ws,
-            )
+            predict_m(pred, m, h, jac, outside, ws)
             for c in range(n_ch):
                 iv[c] = st[C.N_SETTINGS + c] if outside[m[4][c]] else inv_var_in[c]
         acquired = False
@@ -282,25 +210,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
             for q in range(3):
                 pose[q] = pred[q]
             # a gross outlier shows at the prediction already: drop it before it drags the fit
-            predict_ws(
-                pose,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6],
-                m[7],
-                m[8],
-                m[9],
-                m[10],
-                m[11],
-                h,
-                jac,
-                outside,
-                ws,
-            )
+            predict_m(pose, m, h, jac, outside, ws)
             worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
             if worst >= 0 and zmax > 4.0 * outlier_gate and z2 < outlier_gate and n_use > min_ch:
                 use[worst] = False
@@ -387,25 +297,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 cost = c_alt
                 ambiguous = amb
                 jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
-            predict_ws(
-                pose,
-                m[0],
-                m[1],
-                m[2],
-                m[3],
-                m[4],
-                m[5],
-                m[6],
-                m[7],
-                m[8],
-                m[9],
-                m[10],
-                m[11],
-                h,
-                jac,
-                outside,
-                ws,
-            )
+            predict_m(pose, m, h, jac, outside, ws)
             normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
             inverse_diag(ws[10], n_dof, diag)
             bad = cost / dof_left > gate
