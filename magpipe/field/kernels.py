@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["predict", "predict_ws", "predict_m", "workspace", "predict_many", "crlb_info"]
+__all__ = ["predict_ws", "predict_m", "workspace", "predict_many"]
 
 
 @njit(cache=True, inline="always")
@@ -291,48 +291,6 @@ def workspace(n_sensors, hmax):
     return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 2, 8)))
 
 
-@njit(cache=True)
-def predict(
-    pose,
-    sensor_xy,
-    terms,
-    coef,
-    offset,
-    ch_sensor,
-    ch_axis,
-    k,
-    hmax,
-    map_coef,
-    map_origin,
-    map_step,
-    map_shape,
-    h_out,
-    jac_out,
-    outside,
-):
-    """:func:`predict_ws` with its own work array (simpler, slower: allocates per call)."""
-    ws = workspace(sensor_xy.shape[0], hmax)
-    predict_ws(
-        pose,
-        sensor_xy,
-        terms,
-        coef,
-        offset,
-        ch_sensor,
-        ch_axis,
-        k,
-        hmax,
-        map_coef,
-        map_origin,
-        map_step,
-        map_shape,
-        h_out,
-        jac_out,
-        outside,
-        ws,
-    )
-
-
 @njit(cache=True, inline="always")  # a call through it costs nothing
 def predict_m(pose, m, h_out, jac_out, outside, ws):
     """:func:`predict_ws` with the model as one ModelArrays tuple ``m``."""
@@ -376,7 +334,7 @@ def predict_many(
     jac_out,
     outside,
 ):
-    """Vectorized :func:`predict` over poses (N, 3) into h_out (N, C), jac_out (N, C, 3)."""
+    """Vectorized :func:`predict_ws` over poses (N, 3) into h_out (N, C), jac_out (N, C, 3)."""
     ws = workspace(sensor_xy.shape[0], hmax)
     for i in range(poses.shape[0]):
         predict_ws(
@@ -398,18 +356,3 @@ def predict_many(
             outside[i],
             ws,
         )
-
-
-@njit(cache=True)
-def crlb_info(jac, inv_var, n_dof):
-    """Fisher information J^T W J (n_dof x n_dof) for one sample; NaN channels skipped."""
-    info = np.zeros((n_dof, n_dof))
-    for ci in range(jac.shape[0]):
-        w = inv_var[ci]
-        if w == 0.0:
-            continue
-        for a in range(n_dof):
-            ja = jac[ci, a] * w
-            for b in range(n_dof):
-                info[a, b] += ja * jac[ci, b]
-    return info

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..field.kernels import predict_m, workspace
+from ..field.kernels import predict_m
 
 # settings indices
 S_DOF = 0
@@ -374,52 +374,3 @@ def select_channels(v, use):
         if use[c]:
             n += 1
     return n
-
-
-@njit(cache=True)
-def gauss_newton(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside):
-    """:func:`gauss_newton_ws` with its own work array."""
-    ws = workspace(m[0].shape[0], m[7])
-    return gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws)
-
-
-@njit(cache=True)
-def acquire(
-    v,
-    inv_var,
-    use,
-    n_dof,
-    theta_fixed,
-    center_x,
-    center_y,
-    theta_range,
-    grid_n,
-    pitch,
-    huber,
-    m,
-    h,
-    jac,
-    outside,
-    best_pose,
-):
-    """:func:`acquire_ws` with its own work array."""
-    ws = workspace(m[0].shape[0], m[7])
-    return acquire_ws(
-        v,
-        inv_var,
-        use,
-        n_dof,
-        theta_fixed,
-        center_x,
-        center_y,
-        theta_range,
-        grid_n,
-        pitch,
-        huber,
-        m,
-        h,
-        jac,
-        outside,
-        best_pose,
-        ws,
-    )
