@@ -374,3 +374,20 @@ def select_channels(v, use):
         if use[c]:
             n += 1
     return n
+
+
+@njit(cache=True)
+def has_outside_noise(st, m):
+    """True where the settings carry the noise to use outside the model's residual maps."""
+    return st.shape[0] > N_SETTINGS and m[8].shape[2] > 0
+
+
+@njit(cache=True)
+def outside_weights(pose, known, st, m, inv_var_in, inv_var, h, jac, outside, ws):
+    """Set ``inv_var`` (C,): channels of sensors outside a residual map at ``pose`` (all of them
+    where the pose is not ``known``) weigh with the plain model's residual (``st`` tail)."""
+    if known:
+        predict_m(pose, m, h, jac, outside, ws)
+    for c in range(inv_var.shape[0]):
+        out_c = (not known) or outside[m[4][c]] != 0
+        inv_var[c] = st[N_SETTINGS + c] if out_c else inv_var_in[c]

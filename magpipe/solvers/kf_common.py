@@ -25,7 +25,7 @@ from numba import njit
 from ..errors import InputError
 from ..field.kernels import predict_m, workspace
 from . import common as C
-from .common import acquire_ws, gauss_newton_ws, normal_equations
+from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
 
 __all__ = [
     "CARRY_SIZE",
@@ -754,7 +754,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     n_s = m[0].shape[0]
     # channels of sensors outside a residual map weigh with the plain model's residual
     # (st carries those inverse variances after its N_SETTINGS entries)
-    has_out_noise = st.shape[0] > C.N_SETTINGS and m[8].shape[2] > 0
+    has_out_noise = has_outside_noise(st, m)
     inv_var = inv_var_in.copy()
     ws_out = workspace(n_s, m[7])
     h_out = np.zeros(n_ch)
@@ -861,14 +861,10 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             t_state = t[i]
             sig_pos = _pose_std(p, dof)
         if has_out_noise:
-            if lock:
-                pose_out[0] = x[0]
-                pose_out[1] = x[1]
-                pose_out[2] = x[2] if dof == 3 else th_fix
-                predict_m(pose_out, m, h_out, j_out, o_out, ws_out)
-            for c in range(n_ch):
-                out_c = (not lock) or o_out[m[4][c]] != 0
-                inv_var[c] = st[C.N_SETTINGS + c] if out_c else inv_var_in[c]
+            pose_out[0] = x[0]
+            pose_out[1] = x[1]
+            pose_out[2] = x[2] if dof == 3 else th_fix
+            outside_weights(pose_out, lock, st, m, inv_var_in, inv_var, h_out, j_out, o_out, ws_out)
         if n_use < min_ch:  # too few readings: propagate only
             flags |= C.F_PREDICTED
             if lock:

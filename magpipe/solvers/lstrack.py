@@ -17,8 +17,10 @@ from . import common as C
 from .common import (
     acquire_ws,
     gauss_newton_core,
+    has_outside_noise,
     inverse_diag,
     normal_equations_into,
+    outside_weights,
     select_channels,
     solve_sym,
     weighted_cost,
@@ -119,6 +121,35 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have
 
 
 @njit(cache=True)
+def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws):
+    """Global acquisition around ``pred`` into ``pose``, then the solver's own refinement.
+
+    Returns (cost, ambiguous, iterations).
+    """
+    _, ambiguous = acquire_ws(
+        v,
+        inv_var,
+        use,
+        n_dof,
+        pred[2],
+        pred[0],
+        pred[1],
+        st[C.S_THETA_RANGE],
+        int(st[C.S_ACQ_GRID]),
+        st[C.S_PITCH],
+        st[C.S_HUBER],
+        m,
+        h,
+        jac,
+        outside,
+        pose,
+        ws,
+    )
+    cost, iters, _ = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
+    return cost, ambiguous, iters
+
+
+@njit(cache=True)
 def _worst_channel(v, h, inv_var, use):
     """(index, normalized residual) of the worst used channel, and the second worst's."""
     worst = -1
@@ -143,12 +174,11 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
     ``st`` may carry, after its N_SETTINGS entries, one inverse variance per channel to use
     where the channel's sensor lies outside the model's residual map.
     """
-    has_out_noise = st.shape[0] > C.N_SETTINGS and m[8].shape[2] > 0
+    has_out_noise = has_outside_noise(st, m)
     iv = inv_var_in.copy()
     inv_var = iv
     n, n_ch = readings.shape
     n_dof = int(st[C.S_DOF])
-    pitch = st[C.S_PITCH]
     gate = st[C.S_RES_GATE]
     outlier_gate = st[C.S_OUTLIER_GATE]
     min_ch = int(st[C.S_MIN_CHANNELS])
@@ -199,9 +229,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
             pred[2] = st[C.S_THETA_FIXED]
         # channels of sensors outside a residual map weigh with the plain model's residual
         if has_out_noise:
-            predict_m(pred, m, h, jac, outside, ws)
-            for c in range(n_ch):
-                iv[c] = st[C.N_SETTINGS + c] if outside[m[4][c]] else inv_var_in[c]
+            outside_weights(pred, True, st, m, inv_var_in, iv, h, jac, outside, ws)
         acquired = False
         ambiguous = False
         jumped = False
@@ -220,26 +248,9 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 flags |= C.F_REJECTED
             cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, True)
         else:
-            cost, ambiguous = acquire_ws(
-                v,
-                inv_var,
-                use,
-                n_dof,
-                pred[2],
-                pred[0],
-                pred[1],
-                st[C.S_THETA_RANGE],
-                int(st[C.S_ACQ_GRID]),
-                pitch,
-                st[C.S_HUBER],
-                m,
-                h,
-                jac,
-                outside,
-                pose,
-                ws,
+            cost, ambiguous, iters = _acquire(
+                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws
             )
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
             acquired = True
         # an outlier left after the fit: reject the worst channel (one per sample at most,
         # so a wrong pose cannot discard the channels that contradict it)
@@ -268,26 +279,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 bad = True
         if bad and lock:
             # re-acquire around the prediction and keep whichever explains the readings best
-            c_alt, amb = acquire_ws(
-                v,
-                inv_var,
-                use,
-                n_dof,
-                pred[2],
-                pred[0],
-                pred[1],
-                st[C.S_THETA_RANGE],
-                int(st[C.S_ACQ_GRID]),
-                pitch,
-                st[C.S_HUBER],
-                m,
-                h,
-                jac,
-                outside,
-                alt,
-                ws,
-            )
-            c_alt, it2, _ = _refine(mode, v, inv_var, use, alt, n_dof, st, m, h, jac, outside, ws)
+            c_alt, amb, it2 = _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws)
             iters += it2
             events[C.E_REACQUIRED] += 1
             acquired = True
