@@ -90,3 +90,67 @@ def test_model_for_another_layout_is_refused(model_path, tmp_path):
     simulate("linear4", p, trajectory="standstill", duration_s=0.1, seed=1)
     with pytest.raises(ModelError, match="fitted for layout kawato3"):
         estimate_log(read_log(p), load_model(model_path), "nls")
+
+
+@pytest.mark.parametrize("solver", ["nls", "glsdc"])
+@pytest.mark.parametrize("dof", [2, 3])
+def test_linear_shortcut_gives_the_iterated_estimate(solver, dof, model_path, tmp_path):
+    # the shortcut finishes small steps on the linearized model: same poses within tol_mm
+    p = tmp_path / "rot.parquet"
+    simulate(
+        "kawato3", p, trajectory="rotation" if dof == 3 else "zigzag", duration_s=2, rate_hz=800, seed=23
+    )
+    lg = read_log(p)
+    model = load_model(model_path)
+    fast = estimate_log(lg, model, solver, SolverSettings(dof=dof))
+    slow = estimate_log(lg, model, solver, SolverSettings(dof=dof, linear_shortcut=False))
+    assert fast["valid"].all() and slow["valid"].all()
+    tol = SolverSettings().tol_mm
+    d = np.abs(np.column_stack([fast["x_mm"] - slow["x_mm"], fast["y_mm"] - slow["y_mm"]]))
+    d_th = np.abs(fast["theta_rad"] - slow["theta_rad"]) * 100.0
+    if solver == "nls":
+        assert d.max() <= tol and d_th.max() <= tol
+    else:
+        # GLSDC stops where J falls by less than tol_j: where that falls between the linear
+        # and the evaluated cost, the two stop an iteration apart (more at a reversal, where
+        # the loop runs long), a step of ~alpha 0.8^n the remaining distance
+        same = fast["iterations"] == slow["iterations"]
+        assert same.mean() > 0.95
+        assert np.mean(np.abs(fast["iterations"] - slow["iterations"]) <= 1) > 0.99
+        # (the difference carries on a few samples: GLSDC leans on its warm start); against
+        # the noise-limited precision sigma: 99% within sigma / 10, all within sigma (at a
+        # reversal, where J's fall is slow and the stopping rule loose, it is the rule's slack)
+        sigma = np.median(slow["std_x_mm"])
+        assert np.quantile(d, 0.99) < 0.1 * sigma and np.quantile(d_th, 0.99) < 0.1 * sigma
+        assert d.max() < sigma
+    np.testing.assert_allclose(
+        fast["residual_rms_v"], slow["residual_rms_v"], rtol=0, atol=0.05 * max(model.noise_v)
+    )
+    assert np.any(fast["residual_rms_v"] != slow["residual_rms_v"])  # the shortcut was taken
+
+
+def test_glsdc_closed_form_counts_the_iterations_of_the_loop():
+    from magpipe.solvers.lstrack import glsdc_linear_iterations
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        # a linear least-squares problem: J(x) = |A x - b|^2, GLSDC from x = 0
+        a = rng.standard_normal((6, 2))
+        b = rng.standard_normal(6) * rng.uniform(0.1, 10)
+        alpha = rng.uniform(0.05, 1.0)
+        s = np.linalg.lstsq(a, b, rcond=None)[0]
+        x = np.zeros(2)
+        cost = np.sum(b**2)
+        n = 0
+        while n < 200:
+            n += 1
+            x1 = x + alpha * s * (1 - alpha) ** (n - 1)  # the GLSDC step from x (H fixed)
+            c1 = np.sum((a @ x1 - b) ** 2)
+            done = cost - c1 < 1e-2
+            x, cost = x1, c1
+            if done:
+                break
+        q = np.sum(b**2) - np.sum((a @ s - b) ** 2)
+        n_lin, frac = glsdc_linear_iterations(q, alpha, 1e-2, 200)
+        assert n_lin == n
+        np.testing.assert_allclose(frac * s, x, atol=1e-12)

@@ -76,50 +76,33 @@ def predict_ws(
     X = pose[0]
     Y = pose[1]
     th = pose[2]
-    F = ws[0]
-    dFx = ws[1]
-    dFy = ws[2]
-    dPth = ws[3]
-    tx = ws[4, 0]  # [cos(h kx) for h in 0..hmax] + [sin(h kx) ...]
-    ty = ws[4, 1]
-    tdx = ws[4, 2]
-    tdy = ws[5, 0]
-    tcx = tx[: hmax + 1]
-    tsx = tx[hmax + 1 :]
-    tcy = ty[: hmax + 1]
-    tsy = ty[hmax + 1 :]
-    rot = ws[6]
-    cache = ws[7, 0]
-    gx = ws[8, 0]
-    gdx = ws[8, 1]
-    gy = ws[8, 2]
-    gdy = ws[8, 3]
+    # ws planes (indexed directly: a view per array would cost a reference count each call):
+    # 0-2 F, dF/dX, dF/dY (sensor, component); 3 dP/dtheta; 4 [cos | sin](h k x), same in y,
+    # their d/dx; 5 d/dy; 6 per-sensor rotation terms; 7 the theta cache; 8 dense gathers
+    h1 = hmax + 1
     dense = terms[0, 0] < 0
     nl = terms[0, 1] if dense else 0
-    F[:, :] = 0.0
-    dFx[:, :] = 0.0
-    dFy[:, :] = 0.0
     # what depends on theta alone is cached: solvers call this many times at one theta
-    if cache[1] != 1.0 or cache[0] != th:
+    if ws[7, 0, 1] != 1.0 or ws[7, 0, 0] != th:
         c = np.cos(th)
         s = np.sin(th)
-        cache[0] = th
-        cache[1] = 1.0
-        cache[2] = c
-        cache[3] = s
+        ws[7, 0, 0] = th
+        ws[7, 0, 1] = 1.0
+        ws[7, 0, 2] = c
+        ws[7, 0, 3] = s
         for si in range(n_sensors):
             dx = sensor_xy[si, 0]
             dy = sensor_xy[si, 1]
             ox = c * dx - s * dy
             oy = s * dx + c * dy
-            rot[si, 0] = np.cos(k * ox)
-            rot[si, 1] = np.sin(k * ox)
-            rot[si, 2] = np.cos(k * oy)
-            rot[si, 3] = np.sin(k * oy)
-            rot[si, 4] = ox
-            rot[si, 5] = oy
-            dPth[si, 0] = -oy
-            dPth[si, 1] = ox
+            ws[6, si, 0] = np.cos(k * ox)
+            ws[6, si, 1] = np.sin(k * ox)
+            ws[6, si, 2] = np.cos(k * oy)
+            ws[6, si, 3] = np.sin(k * oy)
+            ws[6, si, 4] = ox
+            ws[6, si, 5] = oy
+            ws[3, si, 0] = -oy
+            ws[3, si, 1] = ox
             # world components this sensor needs: x/y channels mix Fx, Fy; z reads Fz
             j0 = 3
             j1 = -1
@@ -129,55 +112,59 @@ def predict_ws(
                     hi = 1 if ch_axis[ci] < 2 else 2
                     j0 = min(j0, lo)
                     j1 = max(j1, hi)
-            rot[si, 6] = j0
-            rot[si, 7] = j1
-    c = cache[2]
-    s = cache[3]
+            ws[6, si, 6] = j0
+            ws[6, si, 7] = j1
+    c = ws[7, 0, 2]
+    s = ws[7, 0, 3]
     ckx = np.cos(k * X)
     skx = np.sin(k * X)
     cky = np.cos(k * Y)
     sky = np.sin(k * Y)
     use_map = map_coef.shape[2] > 0
     for si in range(n_sensors):
-        j0 = int(rot[si, 6])
-        j1 = int(rot[si, 7])
-        px = X + rot[si, 4]
-        py = Y + rot[si, 5]
-        c1x = ckx * rot[si, 0] - skx * rot[si, 1]
-        s1x = skx * rot[si, 0] + ckx * rot[si, 1]
-        c1y = cky * rot[si, 2] - sky * rot[si, 3]
-        s1y = sky * rot[si, 2] + cky * rot[si, 3]
+        j0 = int(ws[6, si, 6])
+        j1 = int(ws[6, si, 7])
+        px = X + ws[6, si, 4]
+        py = Y + ws[6, si, 5]
+        c1x = ckx * ws[6, si, 0] - skx * ws[6, si, 1]
+        s1x = skx * ws[6, si, 0] + ckx * ws[6, si, 1]
+        c1y = cky * ws[6, si, 2] - sky * ws[6, si, 3]
+        s1y = sky * ws[6, si, 2] + cky * ws[6, si, 3]
         # tables over harmonics h: [cos(h kx) | sin(h kx)] and their d/dx
-        tcx[0] = 1.0
-        tsx[0] = 0.0
-        tcy[0] = 1.0
-        tsy[0] = 0.0
-        tdx[0] = 0.0
-        tdx[hmax + 1] = 0.0
-        tdy[0] = 0.0
-        tdy[hmax + 1] = 0.0
+        ws[4, 0, 0] = 1.0
+        ws[4, 0, h1] = 0.0
+        ws[4, 1, 0] = 1.0
+        ws[4, 1, h1] = 0.0
+        ws[4, 2, 0] = 0.0
+        ws[4, 2, h1] = 0.0
+        ws[5, 0, 0] = 0.0
+        ws[5, 0, h1] = 0.0
         for h in range(1, hmax + 1):
-            cx = tcx[h - 1] * c1x - tsx[h - 1] * s1x
-            sx_ = tsx[h - 1] * c1x + tcx[h - 1] * s1x
-            cy = tcy[h - 1] * c1y - tsy[h - 1] * s1y
-            sy_ = tsy[h - 1] * c1y + tcy[h - 1] * s1y
-            tcx[h] = cx
-            tsx[h] = sx_
-            tcy[h] = cy
-            tsy[h] = sy_
+            cx = ws[4, 0, h - 1] * c1x - ws[4, 0, h1 + h - 1] * s1x
+            sx_ = ws[4, 0, h1 + h - 1] * c1x + ws[4, 0, h - 1] * s1x
+            cy = ws[4, 1, h - 1] * c1y - ws[4, 1, h1 + h - 1] * s1y
+            sy_ = ws[4, 1, h1 + h - 1] * c1y + ws[4, 1, h - 1] * s1y
+            ws[4, 0, h] = cx
+            ws[4, 0, h1 + h] = sx_
+            ws[4, 1, h] = cy
+            ws[4, 1, h1 + h] = sy_
             hk = h * k
-            tdx[h] = -hk * sx_
-            tdx[hmax + 1 + h] = hk * cx
-            tdy[h] = -hk * sy_
-            tdy[hmax + 1 + h] = hk * cy
+            ws[4, 2, h] = -hk * sx_
+            ws[4, 2, h1 + h] = hk * cx
+            ws[5, 0, h] = -hk * sy_
+            ws[5, 0, h1 + h] = hk * cy
         if dense:
             # product form F = fx^T C fy over the compact function list (full basis)
             for a in range(nl):
                 ia = terms[1 + a, 0] + terms[1 + a, 1] * (hmax + 1)
-                gx[a] = tx[ia]
-                gdx[a] = tdx[ia]
-                gy[a] = ty[ia]
-                gdy[a] = tdy[ia]
+                ws[8, 0, a] = ws[4, 0, ia]
+                ws[8, 1, a] = ws[4, 2, ia]
+                ws[8, 2, a] = ws[4, 1, ia]
+                ws[8, 3, a] = ws[5, 0, ia]
+            for j in range(3):
+                ws[0, si, j] = 0.0
+                ws[1, si, j] = 0.0
+                ws[2, si, j] = 0.0
             for j in range(j0, j1 + 1):
                 fj = 0.0
                 fxj = 0.0
@@ -188,28 +175,27 @@ def predict_ws(
                     row = a * nl
                     for b in range(nl):
                         cc = coef[si, j, row + b]
-                        u += cc * gy[b]
-                        w += cc * gdy[b]
-                    fj += gx[a] * u
-                    fxj += gdx[a] * u
-                    fyj += gx[a] * w
-                F[si, j] += fj
-                dFx[si, j] += fxj
-                dFy[si, j] += fyj
+                        u += cc * ws[8, 2, b]
+                        w += cc * ws[8, 3, b]
+                    fj += ws[8, 0, a] * u
+                    fxj += ws[8, 1, a] * u
+                    fyj += ws[8, 0, a] * w
+                ws[0, si, j] += fj
+                ws[1, si, j] += fxj
+                ws[2, si, j] += fyj
         else:
             # all three components in registers (coefficients of unused ones are zero)
             f0 = f1 = f2 = 0.0
             x0 = x1 = x2 = 0.0
             y0 = y1 = y2 = 0.0
-            h1 = hmax + 1
             for t in range(n_terms):
                 ix = terms[t, 0] + terms[t, 1] * h1
                 iy = terms[t, 2] + terms[t, 3] * h1
-                fx = tx[ix]
-                fy = ty[iy]
+                fx = ws[4, 0, ix]
+                fy = ws[4, 1, iy]
                 phi = fx * fy
-                phx = tdx[ix] * fy
-                phy = fx * tdy[iy]
+                phx = ws[4, 2, ix] * fy
+                phy = fx * ws[5, 0, iy]
                 a0 = coef[si, 0, t]
                 a1 = coef[si, 1, t]
                 a2 = coef[si, 2, t]
@@ -222,15 +208,15 @@ def predict_ws(
                 y0 += a0 * phy
                 y1 += a1 * phy
                 y2 += a2 * phy
-            F[si, 0] = f0
-            F[si, 1] = f1
-            F[si, 2] = f2
-            dFx[si, 0] = x0
-            dFx[si, 1] = x1
-            dFx[si, 2] = x2
-            dFy[si, 0] = y0
-            dFy[si, 1] = y1
-            dFy[si, 2] = y2
+            ws[0, si, 0] = f0
+            ws[0, si, 1] = f1
+            ws[0, si, 2] = f2
+            ws[1, si, 0] = x0
+            ws[1, si, 1] = x1
+            ws[1, si, 2] = x2
+            ws[2, si, 0] = y0
+            ws[2, si, 1] = y1
+            ws[2, si, 2] = y2
         outside[si] = 0
         if use_map:
             gu = (px - map_origin[si, 0]) / map_step
@@ -257,29 +243,29 @@ def predict_ws(
                             acc += cc * wu[a] * wv[b]
                             ax += cc * du[a] * wv[b]
                             ay += cc * wu[a] * dv[b]
-                    F[si, j] += acc
-                    dFx[si, j] += ax / map_step
-                    dFy[si, j] += ay / map_step
+                    ws[0, si, j] += acc
+                    ws[1, si, j] += ax / map_step
+                    ws[2, si, j] += ay / map_step
     for ci in range(ch_sensor.shape[0]):
         si = ch_sensor[ci]
         ax = ch_axis[ci]
-        gth_x = dFx[si, 0] * dPth[si, 0] + dFy[si, 0] * dPth[si, 1]
-        gth_y = dFx[si, 1] * dPth[si, 0] + dFy[si, 1] * dPth[si, 1]
+        gth_x = ws[1, si, 0] * ws[3, si, 0] + ws[2, si, 0] * ws[3, si, 1]
+        gth_y = ws[1, si, 1] * ws[3, si, 0] + ws[2, si, 1] * ws[3, si, 1]
         if ax == 0:
-            h_out[ci] = offset[ci] + c * F[si, 0] + s * F[si, 1]
-            jac_out[ci, 0] = c * dFx[si, 0] + s * dFx[si, 1]
-            jac_out[ci, 1] = c * dFy[si, 0] + s * dFy[si, 1]
-            jac_out[ci, 2] = -s * F[si, 0] + c * F[si, 1] + c * gth_x + s * gth_y
+            h_out[ci] = offset[ci] + c * ws[0, si, 0] + s * ws[0, si, 1]
+            jac_out[ci, 0] = c * ws[1, si, 0] + s * ws[1, si, 1]
+            jac_out[ci, 1] = c * ws[2, si, 0] + s * ws[2, si, 1]
+            jac_out[ci, 2] = -s * ws[0, si, 0] + c * ws[0, si, 1] + c * gth_x + s * gth_y
         elif ax == 1:
-            h_out[ci] = offset[ci] - s * F[si, 0] + c * F[si, 1]
-            jac_out[ci, 0] = -s * dFx[si, 0] + c * dFx[si, 1]
-            jac_out[ci, 1] = -s * dFy[si, 0] + c * dFy[si, 1]
-            jac_out[ci, 2] = -c * F[si, 0] - s * F[si, 1] - s * gth_x + c * gth_y
+            h_out[ci] = offset[ci] - s * ws[0, si, 0] + c * ws[0, si, 1]
+            jac_out[ci, 0] = -s * ws[1, si, 0] + c * ws[1, si, 1]
+            jac_out[ci, 1] = -s * ws[2, si, 0] + c * ws[2, si, 1]
+            jac_out[ci, 2] = -c * ws[0, si, 0] - s * ws[0, si, 1] - s * gth_x + c * gth_y
         else:
-            h_out[ci] = offset[ci] + F[si, 2]
-            jac_out[ci, 0] = dFx[si, 2]
-            jac_out[ci, 1] = dFy[si, 2]
-            jac_out[ci, 2] = dFx[si, 2] * dPth[si, 0] + dFy[si, 2] * dPth[si, 1]
+            h_out[ci] = offset[ci] + ws[0, si, 2]
+            jac_out[ci, 0] = ws[1, si, 2]
+            jac_out[ci, 1] = ws[2, si, 2]
+            jac_out[ci, 2] = ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1]
 
 
 @njit(cache=True)

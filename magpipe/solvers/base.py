@@ -29,7 +29,8 @@ class SolverSettings:
     theta_rad : theta held fixed when dof == 2, rad
     start_x_mm, start_y_mm : approximate start (within half a pitch): chooses the pitch
     max_iter : iteration cap per sample (nls, glsdc)
-    tol_mm : convergence: step below this (mm; theta scaled by 100 mm)
+    tol_mm : convergence: step, or the error a Gauss-Newton step leaves, below this (mm;
+        theta scaled by 100 mm); 1 um is ~1/20 of the noise-limited precision of typical sensors
     alpha : GLSDC scale (Kawato-Kim: 0.2)
     tol_j : GLSDC: stop when the cost J falls by less than this (chi-square units)
     residual_gate : a sample whose cost per degree of freedom exceeds this is re-acquired
@@ -46,6 +47,11 @@ class SolverSettings:
     estimate_amplitude : ekf/ukf: field amplitudes A, B as states (the patent's formulation)
     amp_std : random-walk std of the amplitude states per sample (relative)
     lost_samples : consecutive failed samples that count as lost lock (ekf, ukf)
+    linear_shortcut : nls/glsdc: where a step is so small that the model is linear over it
+        (its error below ``tol_mm``), finish on the linearized model instead of evaluating
+        the model again (nls: the same poses; glsdc: the same within ``tol_mm`` except where
+        J's fall is at ``tol_j``, when it may stop one iteration apart; False evaluates
+        every iterate)
     """
 
     dof: int = 2
@@ -53,7 +59,7 @@ class SolverSettings:
     start_x_mm: float | None = None
     start_y_mm: float | None = None
     max_iter: int = 20
-    tol_mm: float = 2e-4
+    tol_mm: float = 1e-3
     alpha: float = 0.2
     tol_j: float = 1e-2
     residual_gate: float = 10.0
@@ -72,6 +78,7 @@ class SolverSettings:
     estimate_amplitude: bool = False
     amp_std: float = 1e-4
     lost_samples: int = 5
+    linear_shortcut: bool = True
 
     def __post_init__(self):
         if self.dof not in (2, 3):
@@ -111,6 +118,7 @@ class SolverSettings:
         s[C.S_AMP_STD] = self.amp_std
         s[C.S_PITCH] = layout.pitch_mm
         s[C.S_LOST_SAMPLES] = self.lost_samples
+        s[C.S_SHORTCUT] = float(self.linear_shortcut)
         return s
 
     def to_dict(self):

@@ -37,7 +37,8 @@ S_LOST_SAMPLES = 21
 S_ANG_ACCEL_STD = 22
 S_AMP_STD = 23
 S_MAX_SPEED = 24
-N_SETTINGS = 25
+S_SHORTCUT = 25
+N_SETTINGS = 26
 
 # output columns
 O_X = 0
@@ -212,17 +213,50 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
     returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
     """
     return gauss_newton_core(
-        v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, False
+        v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, False, False
     )
 
 
 @njit(cache=True)
-def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, have_h):
+def step_norm(step, n_dof):
+    """A step's size in mm (theta counted as 100 mm x rad: 1 mrad ~ 0.1 mm at 100 mm)."""
+    smax = 0.0
+    for i in range(n_dof):
+        s = abs(step[i]) * (100.0 if i == 2 else 1.0)
+        if s > smax:
+            smax = s
+    return smax
+
+
+@njit(cache=True)
+def linear_move(v, inv_var, use, pose, step, scale, n_dof, h, jac):
+    """Move ``pose`` by ``scale * step`` on the model linearized at ``pose``: h += J dx.
+
+    ``jac`` stays the Jacobian at the old pose.  Returns the weighted cost at the new pose.
+    """
+    for i in range(n_dof):
+        pose[i] += scale * step[i]
+    for c in range(h.shape[0]):
+        d = 0.0
+        for i in range(n_dof):
+            d += jac[c, i] * step[i]
+        h[c] += scale * d
+    cost, _ = weighted_cost(v, h, inv_var, use)
+    return cost
+
+
+@njit(cache=True)
+def gauss_newton_core(
+    v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, have_h, shortcut
+):
     """:func:`gauss_newton_ws`; with ``have_h`` the caller has h, jac at ``pose`` already.
 
     Converged when a step is below ``tol_mm``, or when the error a Gauss-Newton step
     leaves (quadratic in the step: ~ k step^2 with k the fundamental's wavenumber)
-    is below it.
+    is below it.  With ``shortcut`` (plain least squares only), a first step that small
+    is taken on the linearized model: the readings there are ``h + J step``, which differ
+    from the model's by less than the step's own error, so no evaluation is spent on
+    checking it (a warm-started tracker's usual sample: one model evaluation).
     """
     step = ws[9, 0]
     trial = ws[9, 1]
@@ -244,14 +278,15 @@ def gauss_newton_core(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, 
                 a[i, i] *= 1.0 + lam
         if not solve_sym(a, g, n_dof, step):
             break
-        smax = 0.0
+        smax = step_norm(step, n_dof)
+        if shortcut and it == 1 and huber == 0.0 and k_curv * smax * smax < tol_mm:
+            cost = linear_move(v, inv_var, use, pose, step, 1.0, n_dof, h, jac)
+            converged = True
+            break
         for i in range(3):
             trial[i] = pose[i]
         for i in range(n_dof):
             trial[i] += step[i]
-            s = abs(step[i]) * (100.0 if i == 2 else 1.0)  # 1 mrad ~ 0.1 mm at 100 mm
-            if s > smax:
-                smax = s
         predict_m(trial, m, h, jac, outside, ws)
         c1 = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a1, g1)
         if c1 <= cost * (1.0 + 1e-12) or not np.isfinite(cost):

@@ -19,10 +19,12 @@ from .common import (
     gauss_newton_core,
     has_outside_noise,
     inverse_diag,
+    linear_move,
     normal_equations_into,
     outside_weights,
     select_channels,
     solve_sym,
+    step_norm,
     weighted_cost,
 )
 
@@ -41,10 +43,50 @@ CARRY_SIZE = 11
 
 
 @njit(cache=True)
+def glsdc_linear_iterations(q, alpha, tol_j, max_iter):
+    """Iterations GLSDC makes on a linear model, where a full step lowers J by ``q``.
+
+    On a linear model the iterates are x_n = x_0 + (1 - (1 - alpha)^n) s and the cost falls
+    by q (1 - alpha)^(2(n-1)) (1 - (1 - alpha)^2) at iteration n: the loop stops at the
+    first n where that is below ``tol_j`` (or at ``max_iter``).  Returns (n, 1 - (1 - alpha)^n).
+    """
+    b = (1.0 - alpha) * (1.0 - alpha)
+    drop = q * (1.0 - b)
+    n = 1
+    while drop >= tol_j and n < max_iter:
+        drop *= b
+        n += 1
+    return n, 1.0 - (1.0 - alpha) ** n
+
+
+@njit(cache=True)
 def glsdc_refine(
-    v, inv_var, use, pose, n_dof, max_iter, alpha, tol_j, huber, m, h, jac, outside, ws, have_h=False
+    v,
+    inv_var,
+    use,
+    pose,
+    n_dof,
+    max_iter,
+    alpha,
+    tol_j,
+    huber,
+    m,
+    h,
+    jac,
+    outside,
+    ws,
+    have_h,
+    shortcut,
+    tol_mm,
 ):
-    """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling."""
+    """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling.
+
+    With ``shortcut`` (plain least squares only), once the full Gauss-Newton step is so
+    small that the model is linear over it (its error ~ k step^2 below ``tol_mm``), the
+    iterations are those on the linearized model, in closed form
+    (:func:`glsdc_linear_iterations`): the same iterates and count, without evaluating
+    the model at each.
+    """
     step = ws[9, 0]
     trial = ws[9, 1]
     g = ws[9, 2]
@@ -60,6 +102,15 @@ def glsdc_refine(
         it += 1
         if not solve_sym(a, g, n_dof, step):
             break
+        if shortcut and huber == 0.0:
+            smax = step_norm(step, n_dof)
+            if 2.0 * m[6] * smax * smax < tol_mm:
+                q = 0.0
+                for i in range(n_dof):
+                    q += g[i] * step[i]
+                n_lin, frac = glsdc_linear_iterations(q, alpha, tol_j, max_iter - it + 1)
+                cost = linear_move(v, inv_var, use, pose, step, frac, n_dof, h, jac)
+                return cost, it - 1 + n_lin, True
         for i in range(3):
             trial[i] = pose[i]
         for i in range(n_dof):
@@ -100,6 +151,7 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have
             outside,
             ws,
             have_h,
+            st[C.S_SHORTCUT] > 0,
         )
     return glsdc_refine(
         v,
@@ -117,6 +169,8 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have
         outside,
         ws,
         have_h,
+        st[C.S_SHORTCUT] > 0,
+        st[C.S_TOL_MM],
     )
 
 
