@@ -33,7 +33,7 @@ demo: install
 	$(MP) estimate $(SD)/circle.parquet --model out/model.json --dof 3 --caltable out/caltable.parquet -o out/circle_nls_lut.parquet
 	$(MP) report out/circle_nls.parquet out/circle_glsdc.parquet out/circle_ekf.parquet out/circle_ukf.parquet \
 	  out/circle_nls_lut.parquet out/circle_nls_fieldcal.parquet --reference $(SD)/circle.parquet \
-	  -o out/report_circle.parquet --json out/summary_circle.json --mcap out/report_circle.mcap --plots out/plots_circle
+	  --noise-mv 1 -o out/report_circle.parquet --json out/summary_circle.json --mcap out/report_circle.mcap --plots out/plots_circle
 	$(MP) fit $(SD)/linear4_raster.parquet --terms auto --harmonics auto -o out/model_linear4.json
 	$(MP) estimate $(SD)/linear4_zigzag.parquet --model out/model_linear4.json --solver ukf -o out/linear4_ukf.parquet
 	$(MP) report out/linear4_ukf.parquet --reference $(SD)/linear4_zigzag.parquet -o out/report_linear4.parquet

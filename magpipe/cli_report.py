@@ -63,6 +63,13 @@ from .errors import GateFailed
     help="Model JSON for the Cramer-Rao bound (default: the one the estimate used).",
 )
 @click.option(
+    "--noise-mv",
+    type=float,
+    default=None,
+    help="The sensors' own reading noise for the Cramer-Rao bound, mV (default: the noise "
+    "the estimate assumed, which includes a model's residual error).",
+)
+@click.option(
     "--fail-above-um",
     type=float,
     default=None,
@@ -85,6 +92,7 @@ def report(
     caltable,
     plots,
     model,
+    noise_mv,
     fail_above_um,
     metric,
 ):
@@ -114,6 +122,7 @@ def report(
             fail_above_um=fail_above_um,
             metric=metric,
             mcap_max_rate_hz=mcap_max_rate_hz,
+            noise_mv=noise_mv,
         )
     except GateFailed as exc:
         show(exc.result)

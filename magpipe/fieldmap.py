@@ -54,6 +54,7 @@ DEFAULT_STEP_MM = 2.0
 SMOOTH_CANDIDATES = (1e-3, 1e-2, 1e-1, 1.0)
 SMOOTH_RANGE = (1e-7, 1e3)  # auto goes past the candidates' ends up to these
 DEFAULT_MIN_COUNT = 2
+GAIN_MIN_THETA_RAD = np.deg2rad(1.0)  # fit a sensor's x/y gain ratio only above this spread
 _CLOSE = 1  # cells of the closing that bridges gaps between raster lines
 _HOLDOUT = 5  # sample i is held out (for choosing the smoothing) when i % 5 == 2
 _BATCH = 200_000
@@ -175,8 +176,12 @@ def _penalty(gx, gy, n_comp):
     return sp.kron(p, sp.identity(n_comp)).tocsc()
 
 
-def _design(px, py, th, origin, step, shape, comps, axis):
-    """Sparse rows (n, Gx*Gy*n_comp) of one channel: the map's coefficients -> the reading."""
+def _design(px, py, th, origin, step, shape, comps, axis, gain_col=None):
+    """Sparse rows (n, Gx*Gy*n_comp [+ 1]) of one channel: the map's coefficients -> the reading.
+
+    ``gain_col`` (n,), for a two-axis sensor: the last column, the reading's share of the
+    sensor's x/y gain difference (see :func:`fit_field_map`).
+    """
     import scipy.sparse as sp
 
     iu, iv, u, v, _ = _cells(px, py, origin, step, shape)
@@ -199,10 +204,15 @@ def _design(px, py, th, origin, step, shape, comps, axis):
             continue
         data.append(w16 * np.reshape(f, (-1, 1)) if np.ndim(f) else w16)
         cols.append(node * n_comp + ci)
+    n_map = shape[0] * shape[1] * n_comp
+    if gain_col is not None:
+        data.append(np.reshape(gain_col, (-1, 1)))
+        cols.append(np.full((n, 1), n_map))
     data = np.concatenate(data, axis=1)
     cols = np.concatenate(cols, axis=1)
     rows = np.repeat(np.arange(n), data.shape[1])
-    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(n, shape[0] * shape[1] * n_comp))
+    n_col = n_map + (gain_col is not None)
+    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(n, n_col))
 
 
 def _covered(counts, min_count):
@@ -323,6 +333,7 @@ def fit_field_map(
     min_count=DEFAULT_MIN_COUNT,
     path=None,
     model_path=None,
+    fit_gain=True,
 ):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
@@ -336,12 +347,18 @@ def fit_field_map(
         up to :data:`SMOOTH_RANGE` while the best is at an end) and keeps the one with the
         smallest held-out residual (every 5th sample held out)
     min_count : int, fewest samples of a sensor in a ``step_mm`` cell for it to be mapped
+    fit_gain : bool, fit the ratio of each two-axis sensor's x and y gains with the maps.  A
+        gain difference d makes the readings depend on theta by ~ d * theta * |B| (2 mV per
+        1 % at 5 deg on the sample data), which no world-frame map can hold: each channel
+        reads ``off + g (R(theta) (F + M))``; with ``a = reading - off`` the residual is
+        ``M + eps a`` (x channel) and ``M - eps a`` (y), linear in (M, eps), so eps is one
+        more unknown per sensor, unpenalized; ``g_x = 1 / (1 - eps)``, ``g_y = 1 / (1 + eps)``
     """
     from .estimate import check_model_fits_log, model_fingerprint
 
     path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
     model_path = model_path if model_path is not None else "<model>"
-    base = replace(load_model(model), residual_map=None)
+    base = replace(load_model(model), residual_map=None, gain=None)
     step = float(step_mm)
     if not np.isfinite(step) or step <= 0:
         raise InputError(f"map step must be a positive number of mm; got {step_mm}")
@@ -378,12 +395,23 @@ def fit_field_map(
     c0 = np.floor(lo / step).astype(np.int64)
     ncell = np.floor(hi / step).astype(np.int64) - c0 + 1
     counts = [np.zeros(tuple(ncell[si]), dtype=np.int64) for si in range(n_s)]
+    th_sum = [np.zeros(tuple(ncell[si])) for si in range(n_s)]
+    th_sq = [np.zeros(tuple(ncell[si])) for si in range(n_s)]
     for lg in _batches(source):
         poses, ok = _poses(lg, path)
         for si, s in enumerate(sensors):
             pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
             ij = np.floor(pw / step).astype(np.int64) - c0[si]
             np.add.at(counts[si], (ij[:, 0], ij[:, 1]), 1)
+            np.add.at(th_sum[si], (ij[:, 0], ij[:, 1]), poses[ok, 2])
+            np.add.at(th_sq[si], (ij[:, 0], ij[:, 1]), poses[ok, 2] ** 2)
+    # the heading's spread within a cell, pooled: a gain ratio needs each point seen at
+    # several headings (else the map absorbs its effect and the ratio is not determined)
+    th_within = np.zeros(n_s)
+    for si in range(n_s):
+        n = counts[si]
+        ss = th_sq[si] - np.where(n > 0, th_sum[si] ** 2 / np.maximum(n, 1), 0.0)
+        th_within[si] = np.sqrt(max(ss[n > 1].sum(), 0.0) / max(int((n[n > 1] - 1).sum()), 1))
     masks = [_covered(c, int(min_count)) for c in counts]
     w, h = _largest_common_rectangle(masks)
     if w < 1 or h < 1:
@@ -400,6 +428,10 @@ def fit_field_map(
 
     # pass 3: normal equations per channel, training and held-out rows
     comps = [_world_components(s.axes) for s in sensors]
+    two_axis = [
+        fit_gain and "x" in s.axes and "y" in s.axes and th_within[si] >= GAIN_MIN_THETA_RAD
+        for si, s in enumerate(sensors)
+    ]
     nes = [[_Normal() for _ in s.axes] for s in sensors]
     before_ss = np.zeros(len(lay.channels))
     before_n = np.zeros(len(lay.channels), dtype=np.int64)
@@ -416,6 +448,7 @@ def fit_field_map(
         pred, _ = base.predict(poses[:, 0], poses[:, 1], poses[:, 2])
         resid = readings - pred
         held = idx % _HOLDOUT == 2
+        signal = readings - base.offset_v  # the gain column's regressor: what the gain scales
         col = 0
         for si, s in enumerate(sensors):
             pw = sensor_world_xy(poses, s.x_mm, s.y_mm)
@@ -428,8 +461,11 @@ def fit_field_map(
                     sel = inside & np.isfinite(r) & (held == bool(fold))
                     if not sel.any():
                         continue
+                    gcol = None
+                    if two_axis[si]:
+                        gcol = (1.0 if axis == "x" else -1.0) * signal[sel, col + ai]
                     a = _design(
-                        pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape, comps[si], axis
+                        pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape, comps[si], axis, gcol
                     )
                     nes[si][ai].add(a, r[sel], fold)
                     before_ss[col + ai] += float(r[sel] @ r[sel])
@@ -439,16 +475,22 @@ def fit_field_map(
     # solve per sensor, the smoothing chosen by held-out residual
     weights = 1.0 / np.asarray(base.noise_v, float) ** 2
     coef = np.zeros((n_s, 3, shape[0], shape[1]))
+    gain = np.ones(len(lay.channels))
     after_ss = np.zeros(len(lay.channels))
     holdout_rms = {}
     chosen, tried = {}, {}
     col = 0
     for si, s in enumerate(sensors):
         n_ax, n_comp = len(s.axes), len(comps[si])
-        n_coef = shape[0] * shape[1] * n_comp
+        n_map = shape[0] * shape[1] * n_comp
+        n_coef = n_map + int(two_axis[si])
         if any(ne.count[0] + ne.count[1] == 0 for ne in nes[si]):
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
         pen = _penalty(shape[0], shape[1], n_comp)
+        if two_axis[si]:  # the gain difference is not smoothed
+            import scipy.sparse as sp
+
+            pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
         wts = weights[col : col + n_ax]
         if smooth == "auto":
             n_ho = sum(ne.count[1] for ne in nes[si])
@@ -484,7 +526,13 @@ def fit_field_map(
             ne = nes[si][ai]
             after_ss[col + ai] = ne.ss(c)
             holdout_rms[lay.channels[col + ai]] = float(np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
-        grid = c.reshape(shape[0], shape[1], n_comp)
+        if two_axis[si]:
+            eps = float(c[n_map])
+            for ai, axis in enumerate(s.axes):
+                gain[col + ai] = (
+                    1.0 / (1.0 - eps) if axis == "x" else 1.0 / (1.0 + eps) if axis == "y" else 1.0
+                )
+        grid = c[:n_map].reshape(shape[0], shape[1], n_comp)
         for ci, j in enumerate(comps[si]):
             coef[si, j] = grid[:, :, ci]
         col += n_ax
@@ -517,6 +565,9 @@ def fit_field_map(
             }
             for si, s in enumerate(sensors)
         },
+        "gain": dict(zip(ch, map(float, gain), strict=True)),
+        "theta_within_cell_rad": {s.id: float(th_within[si]) for si, s in enumerate(sensors)},
+        "gain_fitted": {s.id: bool(two_axis[si]) for si, s in enumerate(sensors)},
         "samples_in_map": {s.id: int(used[si]) for si, s in enumerate(sensors)},
         "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
     }
@@ -526,7 +577,9 @@ def fit_field_map(
     held = np.array([holdout_rms.get(c, np.nan) for c in ch])
     noise = np.where(before_n > 0, np.fmax(np.maximum(rms_after, 1e-9), held), base.noise_v)
     fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
-    new = replace(base, residual_map=rmap, noise_v=noise, fit_info=fit_info)
+    new = replace(
+        base, residual_map=rmap, noise_v=noise, fit_info=fit_info, gain=gain if any(two_axis) else None
+    )
     return FieldCalResult(new, info)
 
 

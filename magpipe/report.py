@@ -414,6 +414,7 @@ def report(
     mcap_max_rate_hz=200.0,
     standstill_speed_mm_s=0.2,
     standstill_min_samples=50,
+    noise_mv=None,
 ):
     """Report on one or more trajectories; write the outputs; return a :class:`ReportResult`.
 
@@ -432,10 +433,15 @@ def report(
         ``metric`` of x or y exceeds this on any run
     metric : ``max``, ``rmse``, ``p95`` or ``p99`` for the gate
     standstill_speed_mm_s, standstill_min_samples : what counts as standstill
+    noise_mv : the sensors' own reading noise (mV, one for all channels) for the Cramer-Rao
+        bound; default the noise the estimate assumed, which for a model with residual error
+        (a calibrated one: its held-out residual) is above the sensors' and so loosens the bound
     """
     paths = [trajectories] if isinstance(trajectories, (str, Path)) else list(trajectories)
     if not paths:
         raise InputError("give at least one trajectory")
+    if noise_mv is not None and not (math.isfinite(noise_mv) and noise_mv > 0):
+        raise InputError(f"--noise-mv must be a positive number; got {noise_mv}")
     if metric not in GATE_METRICS:
         raise InputError(f"metric must be one of {', '.join(GATE_METRICS)}; got {metric!r}")
     if fail_above_um is not None:
@@ -500,12 +506,18 @@ def report(
                 bmodel, bnote = _bound_model(bmodel, r, model or r.meta.get("model_path"))
                 if bnote:
                     notes.append(bnote)
+                if noise_mv is not None:
+                    bmodel = bmodel.with_noise(np.full(len(bmodel.channels), 1e-3 * noise_mv))
             pitch = float((r.meta.get("layout") or log.layout.to_dict())["pitch_mm"])
             doc["accuracy"] = _accuracy(
                 r, ref, reference, bmodel, pitch, standstill_speed_mm_s, standstill_min_samples
             )
             doc["accuracy"]["crlb_noise"] = (
-                "the estimate's assumed noise (noise_v)" if bmodel is not None else None
+                None
+                if bmodel is None
+                else "the estimate's assumed noise (noise_v)"
+                if noise_mv is None
+                else f"{noise_mv:g} mV per channel (--noise-mv)"
             )
             st = doc["accuracy"]["standstill"]
             notes.append(

@@ -88,7 +88,10 @@ def rotation(t, duration, pitch, rate):
 
 def raster(t, duration, pitch, rate):
     """A calibration raster: 250 serpentine lines over two pitches (~0.4 mm apart), with a
-    slow rotation of +-5 deg (1.5 cycles) so field maps see every sensor heading."""
+    rotation of +-5 deg that cycles every 7.3 lines, so that each sensor sees every world
+    point at several headings (a slow rotation ties the heading to the position: a field
+    map then absorbs heading-dependent errors such as an x/y gain mismatch on the raster
+    and gets them wrong on any other run)."""
     n_lines = 250
     u = t / duration * n_lines
     line = np.floor(u)
@@ -96,7 +99,7 @@ def raster(t, duration, pitch, rate):
     span = 2 * pitch
     x = span * np.where(line % 2 == 0, frac, 1 - frac)
     y = span * (line + frac) / n_lines
-    th = np.deg2rad(5.0) * np.sin(2 * np.pi * 1.5 * t / duration)
+    th = np.deg2rad(5.0) * np.sin(2 * np.pi * u / 7.3)
     return x, y, th
 
 

@@ -153,6 +153,7 @@ def test_map_info_and_noise(runs):
 def test_map_is_not_extrapolated(runs):
     """Beyond its mapped area a sensor gets the plain Fourier field (and the outside flag)."""
     base, mapped = runs["model"], runs["mapped"].model
+    base = replace(base, gain=mapped.gain)  # the fitted x/y gain ratios hold everywhere
     far = np.array([[400.0, -300.0, 0.0], [50.0, 50.0, 0.0]])
     h0, _ = base.predict(*far.T)
     h1, _ = mapped.predict(*far.T)
@@ -192,7 +193,9 @@ def test_calibrate_field_writes_model(runs, tmp_path):
 def test_existing_map_is_replaced(runs):
     mapped = runs["mapped"].model
     again = fit_field_map(runs["cal"].slice(slice(0, None, 4)), mapped, step_mm=5.0, smooth=0.1)
-    assert again.info["base_model"]["fingerprint"] == model_fingerprint(replace(mapped, residual_map=None))
+    assert again.info["base_model"]["fingerprint"] == model_fingerprint(
+        replace(mapped, residual_map=None, gain=None)
+    )
     # the residual is taken against the Fourier part: the distortion is there again
     assert min(again.info["residual_rms_before_v"].values()) > 4 * NOISE_V
 

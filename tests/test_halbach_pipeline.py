@@ -9,11 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from magpipe.crlb import crlb_std, rms_bound
 from magpipe.estimate import estimate_log
 from magpipe.fieldmap import fit_field_map
 from magpipe.fit import fit_log
 from magpipe.io.log import read_log
 from magpipe.solvers.base import SolverSettings
+from magpipe.solvers.common import F_OUTSIDE_MAP
 
 SD = Path(__file__).resolve().parents[1] / "sample_data"
 HARMONICS = (1, 2, 3, 4, 5, 7, 9)
@@ -58,10 +60,20 @@ def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
 
     bx, by, _ = rmse(before)
     ax, ay, valid = rmse(after)
-    # the README's figures: ~340 / 510 um before, ~22 / 24 um after
+    # the README's figures: ~340 / 510 um before, ~12 / 16 um after over every valid sample
+    # (the approach from the origin is outside the maps: the plain model's error there)
     assert 200 < bx < 600 and 300 < by < 800  # the stated raw error of the best Fourier model
-    assert ax < 40 and ay < 40
-    assert valid > 0.9
+    assert ax < 25 and ay < 25
+    assert valid > 0.99
+    # inside the mapped area: within 1.5x the Cramer-Rao bound of the sensors' own noise
+    # (1 mV, sample_data/regenerate.sh), not of the calibrated model's assumed noise
+    inside = after["valid"] & ((after["flags"] & F_OUTSIDE_MAP) == 0)
+    assert inside.mean() > 0.9
+    ref = [circle.reference[c][inside] for c in ("x_mm", "y_mm", "theta_rad")]
+    bound = 1e3 * rms_bound(crlb_std(mapped, *ref, dof=3, noise_v=np.full(len(mapped.channels), 1e-3)))
+    err = np.column_stack([after["x_mm"][inside] - ref[0], after["y_mm"][inside] - ref[1]])
+    rmse_in = 1e3 * np.sqrt(np.mean(err**2, axis=0))
+    np.testing.assert_array_less(rmse_in, 1.5 * bound[:2])
     # no NaN pose marked valid, and the samples outside the maps are flagged and counted
     assert np.all(np.isfinite(after["x_mm"][after["valid"]]))
     assert after.meta["stats"]["events"]["outside_map"] > 0

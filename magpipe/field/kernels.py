@@ -12,11 +12,14 @@ with ``trig(0, .) = cos`` and ``trig(1, .) = sin``, ``k = 2 pi / pitch``.  A ful
 basis (every product) comes in its dense product form instead: ``terms[0] = (-1, L, 0, 0)``,
 ``terms[1:L+1]`` the compact function list ``(m, sx, m, sx)`` and ``coef[s, j]`` the
 flattened L x L matrix C with ``F = f_x^T C f_y`` (regular loops, no index per term).  A channel
-reads the body-frame component of its sensor's field plus an offset::
+reads the body-frame component of its sensor's field, times its gain, plus an offset::
 
-    x axis:  off + cos(theta) F_x + sin(theta) F_y
-    y axis:  off - sin(theta) F_x + cos(theta) F_y
-    z axis:  off + F_z
+    x axis:  off + g (cos(theta) F_x + sin(theta) F_y)
+    y axis:  off + g (-sin(theta) F_x + cos(theta) F_y)
+    z axis:  off + g F_z
+
+(``g`` is 1 unless a field-map calibration found the two axes of a sensor differ in gain:
+that makes the readings depend on theta in a way no world-frame field can.)
 
 An optional residual map per sensor and component (a uniform cubic B-spline over
 world X, Y) adds to ``F_sj`` where it is defined (calibrated field models).
@@ -61,6 +64,7 @@ def predict_ws(
     map_origin,
     map_step,
     map_shape,
+    gain,
     h_out,
     jac_out,
     outside,
@@ -266,6 +270,12 @@ def predict_ws(
             jac_out[ci, 0] = ws[1, si, 2]
             jac_out[ci, 1] = ws[2, si, 2]
             jac_out[ci, 2] = ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1]
+        g = gain[ci]
+        if g != 1.0:
+            h_out[ci] = offset[ci] + g * (h_out[ci] - offset[ci])
+            jac_out[ci, 0] *= g
+            jac_out[ci, 1] *= g
+            jac_out[ci, 2] *= g
 
 
 @njit(cache=True)
@@ -294,6 +304,7 @@ def predict_m(pose, m, h_out, jac_out, outside, ws):
         m[9],
         m[10],
         m[11],
+        m[12],
         h_out,
         jac_out,
         outside,
@@ -316,6 +327,7 @@ def predict_many(
     map_origin,
     map_step,
     map_shape,
+    gain,
     h_out,
     jac_out,
     outside,
@@ -337,6 +349,7 @@ def predict_many(
             map_origin,
             map_step,
             map_shape,
+            gain,
             h_out[i],
             jac_out[i],
             outside[i],

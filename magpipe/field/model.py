@@ -64,6 +64,7 @@ class ModelArrays(NamedTuple):
     map_origin: np.ndarray  # (S, 2) mm
     map_step: float  # mm
     map_shape: np.ndarray  # (S, 2) int64
+    gain: np.ndarray  # (C,) relative channel gains (1 unless calibrated)
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ class FieldModel:
     fit_info : dict
         Fit statistics (``residual_rms_v``, ``condition_number``, ...).
     residual_map : ResidualMap or None
+    gain : ndarray, shape (C,), or None
+        Relative gain of each channel (None: all 1); field-map calibration sets the
+        ratio of a two-axis sensor's x and y gains.
     """
 
     layout: Layout
@@ -108,6 +112,7 @@ class FieldModel:
     gap_mm: float = 2.0
     fit_info: dict = field(default_factory=dict)
     residual_map: ResidualMap | None = None
+    gain: np.ndarray | None = None
 
     @property
     def terms(self):
@@ -153,6 +158,9 @@ class FieldModel:
             map_origin=mo,
             map_step=step,
             map_shape=shape,
+            gain=np.ones(len(lay.channels))
+            if self.gain is None
+            else np.ascontiguousarray(self.gain, dtype=np.float64),
         )
 
     def predict(self, x_mm, y_mm, theta_rad=0.0):
@@ -217,6 +225,8 @@ class FieldModel:
             "noise_v": dict(zip(lay.channels, self.noise_v.tolist(), strict=True)),
             "fit": self.fit_info,
         }
+        if self.gain is not None and np.any(np.asarray(self.gain) != 1.0):
+            doc["gain"] = dict(zip(lay.channels, np.asarray(self.gain, float).tolist(), strict=True))
         if self.residual_map is not None:
             rm = self.residual_map
             doc["residual_map"] = {
@@ -277,6 +287,7 @@ class FieldModel:
             gap_mm=float(doc.get("gap_mm", lay.gap_mm)),
             fit_info=doc.get("fit", {}),
             residual_map=rmap,
+            gain=_per_channel(doc, "gain", lay, path) if "gain" in doc else None,
         )
 
 

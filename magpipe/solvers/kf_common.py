@@ -1033,7 +1033,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 gb = x[dof + 1] if lock else 1.0
                 for q in range(coef_g.size):
                     coef_g.flat[q] = ga * mx[2].flat[q] + gb * my[2].flat[q]
-            mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11])
+            mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11], m[12])
             cost, amb, iters, n_use, n_drop = global_fix(
                 v, inv_var, use, n_avail, dof, cx, cy, st, mg, h0, jac, outside, pose, cov, keep, w[16]
             )
