@@ -94,7 +94,9 @@ def _progress_bar(quiet, label):
     help="Policy beyond the table's edges (default: the table's own).",
 )
 @click.option("--force", is_flag=True, help="Apply a table built for another model or layout.")
-@click.option("--batch-rows", default=200_000, show_default=True, help="Rows per streamed batch.")
+@click.option(
+    "--batch-rows", default=100_000, show_default=True, help="Rows per streamed batch (memory ~1.8 kB a row)."
+)
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
 @click.option(
     "-o", "--output", required=True, type=click.Path(dir_okay=False), help="Trajectory Parquet to write."

@@ -20,6 +20,10 @@ from .screen import StuckScreen
 from .solvers import common as C
 from .solvers.base import SolverSettings, get_solver
 
+# rows per streamed batch: ~1.8 kB of working memory a row (readings, pose outputs, the
+# Parquet pages read and written); 100k keeps a run of any length near 400 MB
+BATCH_ROWS = 100_000
+
 __all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT", "check_model_fits_log"]
 
 TRAJ_FORMAT = "magpipe.trajectory/1"
@@ -256,7 +260,9 @@ def _log_batches(log, batch_rows):
         yield log.slice(slice(i, i + batch_rows))
 
 
-def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=200_000):
+def estimate_log(
+    log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=BATCH_ROWS
+):
     """Estimate the trajectory of an in-memory :class:`Log`; return a :class:`Trajectory`.
 
     Parameters
@@ -275,7 +281,10 @@ def estimate_log(log, model, solver="nls", settings=None, *, noise_v=None, gap_m
     info, stats = _run(
         _log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm, parts.append, None, len(log)
     )
-    cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
+    if len(parts) == 1:
+        cols = parts[0]
+    else:
+        cols = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else {}
     return Trajectory(cols, {"format": TRAJ_FORMAT, **info, "stats": stats})
 
 
@@ -292,7 +301,7 @@ def estimate(
     caltable_outside=None,
     force=False,
     progress=None,
-    batch_rows=200_000,
+    batch_rows=BATCH_ROWS,
 ):
     """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
 

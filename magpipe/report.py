@@ -5,6 +5,10 @@ resolution at standstill, period slips, the Cramer-Rao bound over the run and th
 efficiency RMSE / bound.  Without one, what a run says of itself: residuals, the noise
 it assumed, covariance-based precision and NIS consistency.
 
+A run estimated with field maps (a field-calibrated model) whose valid samples include some
+flagged outside the maps (``F_OUTSIDE_MAP``: the plain Fourier model was used there) also gets
+the accuracy over the valid samples inside the maps (``accuracy["inside_maps"]``).
+
 Conventions: error = estimate - reference; x, y in um, theta in urad (wrapped to
 (-pi, pi]).  Accuracy statistics use the valid samples only; the valid share says how
 many those are.  Outputs: a Parquet of per-sample errors whose metadata holds the
@@ -53,6 +57,9 @@ TRAJ_READ = (
     "valid",
     "nis",
 )
+OPTIONAL_READ = ("flags",)  # bitmask of magpipe.solvers.common F_*; absent in older files read as 0
+F_OUTSIDE_MAP = 8  # = magpipe.solvers.common.F_OUTSIDE_MAP (not imported: that module needs numba)
+INSIDE_MAPS = "valid samples with every sensor inside its field map (flag 8 clear)"
 _SCALE = {"x": 1e3, "y": 1e3, "theta": 1e6}  # mm -> um, rad -> urad
 _UNIT = {"x": "um", "y": "um", "theta": "urad"}
 _LEVER_MM = 100.0  # turns an angular rate into a speed for the standstill test
@@ -193,20 +200,81 @@ def _slip_events(mask):
     return int(np.count_nonzero(np.diff(np.concatenate([[0], mask.astype(np.int8)])) == 1))
 
 
-def _crlb_rms(model, x, y, th, dof, channels_ok, chunk=100_000):
-    """RMS over samples of the Cramer-Rao std (x, y mm, theta rad): (dof,)."""
+def _crlb_rms(model, x, y, th, dof, channels_ok, subsets=(), chunk=100_000):
+    """RMS over samples of the Cramer-Rao std (x, y mm, theta rad), over all and over subsets.
+
+    Parameters
+    ----------
+    model, dof, channels_ok : as :func:`magpipe.crlb.crlb_std`
+    x, y, th : (N,) poses (mm, rad)
+    subsets : (N,) bool masks to aggregate over as well
+    chunk : samples per bound evaluation (bounds the memory)
+
+    Returns
+    -------
+    list of (dof,) arrays : over all samples, then one per subset (NaN where empty)
+    """
     from .crlb import crlb_std
 
-    ss = np.zeros(dof)
-    n = 0
+    masks = [np.ones(len(x), bool), *subsets]
+    ss = np.zeros((len(masks), dof))
     for i in range(0, len(x), chunk):
         sl = slice(i, i + chunk)
         std = crlb_std(
             model, x[sl], y[sl], th[sl], dof, channels_ok=None if channels_ok is None else channels_ok[sl]
         )
-        ss += np.sum(std**2, axis=0)
-        n += len(std)
-    return np.sqrt(ss / n) if n else np.full(dof, np.nan)
+        for k, m in enumerate(masks):
+            ss[k] += np.sum(std[m[sl]] ** 2, axis=0)
+    counts = [int(m.sum()) for m in masks]
+    return [np.sqrt(s / n) if n else np.full(dof, np.nan) for s, n in zip(ss, counts, strict=True)]
+
+
+def _axis_metrics(ax, e, sel, segs, bound):
+    """Error statistics of one axis over the samples ``sel``, with their bound and efficiency.
+
+    Parameters
+    ----------
+    ax : ``x``, ``y`` or ``theta``
+    e : (N,) errors in um / urad
+    sel : (N,) bool, the samples the statistics cover
+    segs : standstill segments ``(start, stop)`` for the resolution
+    bound : RMS Cramer-Rao std over ``sel`` in mm / rad, or None without a model
+
+    Returns
+    -------
+    dict : unit, rmse, mean, max, p95, p99, resolution, crlb_rms, efficiency
+    """
+    m = {"unit": _UNIT[ax], **_stats(e[sel]), "resolution": _pooled_std(e, sel, segs)}
+    b = None if bound is None else float(bound * _SCALE[ax])
+    m["crlb_rms"] = b
+    m["efficiency"] = m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b) else None
+    return m
+
+
+def _inside_maps(err, valid, inside, axes, segs, bound):
+    """The accuracy over the valid samples inside the field maps: ``accuracy["inside_maps"]``.
+
+    Parameters
+    ----------
+    err : dict of (N,) errors per axis
+    valid, inside : (N,) bool; ``inside`` is a subset of ``valid``
+    axes : the axes of the run
+    segs : standstill segments for the resolution
+    bound : (dof,) RMS Cramer-Rao std over ``inside`` (mm, rad), or None without a model
+
+    Returns
+    -------
+    dict : subset (what it is), samples, share (of the valid samples) and one block per axis
+    """
+    n_valid = int(valid.sum())
+    doc = {
+        "subset": INSIDE_MAPS,
+        "samples": int(inside.sum()),
+        "share": int(inside.sum()) / n_valid,
+    }
+    for k, ax in enumerate(axes):
+        doc[ax] = _axis_metrics(ax, err[ax], inside, segs, None if bound is None else bound[k])
+    return doc
 
 
 def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
@@ -222,12 +290,21 @@ def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     valid = c["valid"]
     segs = standstill_segments(ref["t_s"][idx], rx, ry, rth, speed_mm_s, min_samples)
     axes = ("x", "y", "theta") if run.dof == 3 else ("x", "y")
-    bound = None
+    outside = valid & ((c["flags"] & F_OUTSIDE_MAP) != 0)
+    inside = valid & ~outside if outside.any() else None  # the subset exists where a sample is outside
+    bound = bound_in = None
     if model is not None and valid.any():
         ok = ref.get("channels_ok")
-        bound = _crlb_rms(
-            model, rx[valid], ry[valid], rth[valid], run.dof, None if ok is None else ok[idx][valid]
+        bound, *rest = _crlb_rms(
+            model,
+            rx[valid],
+            ry[valid],
+            rth[valid],
+            run.dof,
+            None if ok is None else ok[idx][valid],
+            subsets=() if inside is None else (inside[valid],),
         )
+        bound_in = rest[0] if rest else None
     acc = {
         "reference": str(ref_path),
         "matched_samples": int(len(idx)),
@@ -242,22 +319,20 @@ def _accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     any_slip = np.zeros(len(idx), bool)
     for k, ax in enumerate(axes):
         e = err[ax]
-        ev = e[valid]
-        m = {"unit": _UNIT[ax], **_stats(ev), "resolution": _pooled_std(e, valid, segs)}
+        m = _axis_metrics(ax, e, valid, segs, None if bound is None else bound[k])
         if ax != "theta":
             slip = valid & (np.abs(e) > pitch_mm / 2 * 1e3)
             any_slip |= slip
             m["slip_samples"] = int(slip.sum())
             m["slip_events"] = _slip_events(slip[valid])
-        b = None if bound is None else float(bound[k] * _SCALE[ax])
-        m["crlb_rms"] = b
-        m["efficiency"] = m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b) else None
         acc[ax] = m
     acc["slips"] = {
         "samples": int(any_slip.sum()),
         "events": _slip_events(any_slip[valid]),
         "half_pitch_mm": pitch_mm / 2,
     }
+    if inside is not None:
+        acc["inside_maps"] = _inside_maps(err, valid, inside, axes, segs, bound_in)
     return acc
 
 
@@ -318,12 +393,19 @@ def _consistency(run):
 
 def _load_run(path, index):
     from .estimate import TRAJ_FORMAT
-    from .io.table import read_columns
+    from .io.table import iter_batches, open_table
 
-    cols, meta = read_columns(path, TRAJ_READ, TRAJ_FORMAT)
-    if len(cols["t_s"]) == 0:
+    pf, meta = open_table(path, TRAJ_FORMAT)
+    names = set(pf.schema_arrow.names)
+    read = TRAJ_READ + tuple(c for c in OPTIONAL_READ if c in names)
+    parts = list(iter_batches(pf, read, path))
+    if not parts or not sum(len(p["t_s"]) for p in parts):
         raise InputError("the trajectory has no samples", path=path)
+    cols = {c: np.concatenate([p[c] for p in parts]) for c in read}
     cols["valid"] = cols["valid"].astype(bool)
+    if "flags" not in cols:
+        cols["flags"] = np.zeros(len(cols["t_s"]), np.int64)
+    cols["flags"] = np.nan_to_num(cols["flags"], nan=0.0).astype(np.int64)  # nulls (read as NaN): none set
     return RunData(index, str(path), Path(str(path)).stem, meta, cols)
 
 
@@ -608,6 +690,8 @@ def _clean(obj):
 def _unit(path):
     """Unit of a summary number by its key path, e.g. ("accuracy", "x", "rmse") -> um."""
     head, last = path[0], path[-1]
+    if head == "accuracy" and len(path) > 2 and path[1] == "inside_maps":
+        path = (head, *path[2:])  # the subset's numbers have the units of the full run's
     if head == "accuracy":
         if len(path) == 3 and path[1] in _UNIT:
             return "1" if last in ("slip_samples", "slip_events", "efficiency") else _UNIT[path[1]]
@@ -726,6 +810,52 @@ def _get(d, *keys):
     return d
 
 
+_AXIS_ROWS = (
+    ("rmse", "RMSE"),
+    ("mean", "mean"),
+    ("max", "max |e|"),
+    ("p95", "p95 |e|"),
+    ("p99", "p99 |e|"),
+    ("resolution", "resolution"),
+    ("crlb_rms", "CRLB rms"),
+)
+
+
+def _axis_rows(blocks, axes):
+    """Table rows of per-axis accuracy statistics.
+
+    Parameters
+    ----------
+    blocks : per run, a dict holding one block per axis (``accuracy`` or its
+        ``inside_maps``), or None where the run has none
+    axes : the axes to show
+
+    Returns
+    -------
+    list of (name, cells)
+    """
+    rows = []
+    for ax in axes:
+        u = _UNIT[ax]
+        for key, name in _AXIS_ROWS:
+            rows.append((f"  {ax} {name} [{u}]", [_num(_get(b, ax, key)) for b in blocks]))
+        rows.append((f"  {ax} RMSE / CRLB", [_num(_get(b, ax, "efficiency")) for b in blocks]))
+    return rows
+
+
+def _inside_rows(runs, axes):
+    """Table rows of the accuracy inside the field maps; none when no run has samples outside."""
+    blocks = [_get(r, "accuracy", "inside_maps") for r in runs]
+    if all(b is None for b in blocks):
+        return []
+    share = [None if b is None else f"{100 * b['share']:.2f} %" for b in blocks]
+    return [
+        (f"accuracy inside the field maps: {INSIDE_MAPS}", None),
+        ("  share of the valid samples", ["-" if s is None else s for s in share]),
+        *_axis_rows(blocks, axes),
+    ]
+
+
 def format_table(summary):
     """The summary as a plain-text table: a row per metric, a column per run."""
     runs = summary["runs"]
@@ -738,19 +868,7 @@ def format_table(summary):
     if summary["has_reference"]:
         rows.append(("accuracy (estimate - reference)", None))
         axes = ("x", "y", "theta") if any(r["dof"] == 3 for r in runs) else ("x", "y")
-        for ax in axes:
-            u = _UNIT[ax]
-            for key, name in (
-                ("rmse", "RMSE"),
-                ("mean", "mean"),
-                ("max", "max |e|"),
-                ("p95", "p95 |e|"),
-                ("p99", "p99 |e|"),
-                ("resolution", "resolution"),
-                ("crlb_rms", "CRLB rms"),
-            ):
-                rows.append((f"  {ax} {name} [{u}]", [_num(_get(r, "accuracy", ax, key)) for r in runs]))
-            rows.append((f"  {ax} RMSE / CRLB", [_num(_get(r, "accuracy", ax, "efficiency")) for r in runs]))
+        rows += _axis_rows([r["accuracy"] for r in runs], axes)
         rows.append(
             ("  standstill segments", [_num(_get(r, "accuracy", "standstill", "segments")) for r in runs])
         )
@@ -763,6 +881,7 @@ def format_table(summary):
                 ],
             )
         )
+        rows += _inside_rows(runs, axes)
     rows.append(("consistency", None))
     rows.append(("  residual mean [mV]", [_num(_ms(_get(r, "residual_rms_v", "mean"))) for r in runs]))
     rows.append(("  residual p95 [mV]", [_num(_ms(_get(r, "residual_rms_v", "p95"))) for r in runs]))
@@ -803,7 +922,7 @@ def format_table(summary):
                     [_num(r[group].get(k)) for r in runs],
                 )
             )
-    w0 = max(len(name) for name, _ in rows)
+    w0 = max(len(name) for name, cells in rows if cells is not None)  # a heading may overhang
     widths = [max(len(str(cells[i])) for _, cells in rows if cells is not None) for i in range(len(runs))]
     lines = []
     for name, cells in rows:

@@ -43,6 +43,10 @@ class StuckScreen:
             same = np.empty(n, bool)
             same[0] = v[0] == self._last[c]
             same[1:] = v[1:] == v[:-1]
+            if not same.any():  # no reading repeats (a live, noisy channel): nothing is stuck
+                self._last[c] = v[-1]
+                self._run[c] = 1
+                continue
             # run length of identical values ending at each sample
             idx = np.arange(n)
             starts = np.where(~same, idx, -1)

@@ -371,3 +371,41 @@ def test_plots_written(data, tmp_path):
         assert b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) > 10_000
     report(data / "nls.parquet", tmp_path / "q.parquet", plots=tmp_path / "noref")
     assert sorted(p.name for p in (tmp_path / "noref").iterdir()) == ["residual_time.png", "trajectory.png"]
+
+
+def test_inside_maps_dof3_theta_and_bound(data, tmp_path):
+    from magpipe import report as report_mod
+    from magpipe.solvers.common import F_OUTSIDE_MAP
+
+    assert report_mod.F_OUTSIDE_MAP == F_OUTSIDE_MAP  # report reads it without importing numba
+    src = pq.ParquetFile(data / "circle3.parquet")
+    tab = src.read()
+    flags = tab.column("flags").to_numpy().copy()
+    th = tab.column("theta_rad").to_numpy().copy()
+    flags[0:40] |= F_OUTSIDE_MAP
+    flags[300:320] |= F_OUTSIDE_MAP
+    th[0:40] += np.pi  # errors near +-pi: wrapped the same way in both subsets
+    tab = tab.set_column(tab.column_names.index("flags"), "flags", pa.array(flags))
+    tab = tab.set_column(tab.column_names.index("theta_rad"), "theta_rad", pa.array(th))
+    footer = {k: v for k, v in src.metadata.metadata.items() if k == b"magpipe.footer"}  # dof, noise
+    pq.write_table(
+        tab.replace_schema_metadata({**tab.schema.metadata, **footer}), tmp_path / "flagged.parquet"
+    )
+    res = report(tmp_path / "flagged.parquet", tmp_path / "r.parquet", reference=data / "circle.parquet")
+    validate(res.summary, "summary", "summary")
+    t, r = _cols(tmp_path / "flagged.parquet"), _cols(data / "circle.parquet")
+    inside = t["valid"] & ((t["flags"] & F_OUTSIDE_MAP) == 0)
+    sub = res.summary["runs"][0]["accuracy"]["inside_maps"]
+    assert sub["samples"] == inside.sum() and set(sub) >= {"x", "y", "theta"}
+    e = np.angle(np.exp(1j * (t["theta_rad"] - r["theta_rad"])))[inside] * 1e6
+    assert sub["theta"]["unit"] == "urad"
+    assert sub["theta"]["rmse"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-9)
+    assert sub["theta"]["max"] == pytest.approx(np.abs(e).max(), rel=1e-9)
+    model = load_model(data / "model.json")
+    noise_doc = _meta(data / "circle3.parquet")["noise_v"]
+    noise = np.array([noise_doc[c] for c in model.channels])
+    b = _fisher_bound(model, r["x_mm"][inside], r["y_mm"][inside], r["theta_rad"][inside], noise, 3)
+    for k, ax in enumerate(("x", "y", "theta")):
+        assert sub[ax]["crlb_rms"] == pytest.approx(b[k] * (1e6 if ax == "theta" else 1e3), rel=1e-9)
+        assert sub[ax]["efficiency"] == pytest.approx(sub[ax]["rmse"] / sub[ax]["crlb_rms"], rel=1e-12)
+    assert res.table().count("theta RMSE [urad]") == 2

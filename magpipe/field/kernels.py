@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["predict_ws", "predict_m", "workspace", "predict_many"]
+__all__ = ["predict_ws", "predict_m", "predict_points", "workspace", "predict_many"]
 
 
 @njit(cache=True, inline="always")
@@ -49,8 +49,8 @@ def _bspline3(u):
     return w0, w1, w2, w3, d0, d1, d2, d3
 
 
-@njit(cache=True, error_model="numpy", fastmath=True)
-def predict_ws(
+@njit(cache=True, error_model="numpy", fastmath=True, inline="always")
+def _field(
     pose,
     sensor_xy,
     terms,
@@ -69,12 +69,11 @@ def predict_ws(
     jac_out,
     outside,
     ws,
+    want_jac,
 ):
-    """Fill ``h_out`` (C,) readings in V and ``jac_out`` (C, 3) dV/d(X mm, Y mm, theta rad).
-
-    ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored
-    there).  ``ws`` is a work array from :func:`workspace` (no allocation per call).
-    """
+    """The model at one pose: :func:`predict_ws`; with ``want_jac`` False, readings only
+    (``jac_out`` untouched; the derivative tables and sums are skipped).  Inlined into
+    each caller with ``want_jac`` a constant, so each copy compiles to its own loop."""
     n_sensors = sensor_xy.shape[0]
     n_terms = terms.shape[0]
     X = pose[0]
@@ -139,10 +138,11 @@ def predict_ws(
         ws[4, 0, h1] = 0.0
         ws[4, 1, 0] = 1.0
         ws[4, 1, h1] = 0.0
-        ws[4, 2, 0] = 0.0
-        ws[4, 2, h1] = 0.0
-        ws[5, 0, 0] = 0.0
-        ws[5, 0, h1] = 0.0
+        if want_jac:
+            ws[4, 2, 0] = 0.0
+            ws[4, 2, h1] = 0.0
+            ws[5, 0, 0] = 0.0
+            ws[5, 0, h1] = 0.0
         for h in range(1, hmax + 1):
             cx = ws[4, 0, h - 1] * c1x - ws[4, 0, h1 + h - 1] * s1x
             sx_ = ws[4, 0, h1 + h - 1] * c1x + ws[4, 0, h - 1] * s1x
@@ -152,19 +152,21 @@ def predict_ws(
             ws[4, 0, h1 + h] = sx_
             ws[4, 1, h] = cy
             ws[4, 1, h1 + h] = sy_
-            hk = h * k
-            ws[4, 2, h] = -hk * sx_
-            ws[4, 2, h1 + h] = hk * cx
-            ws[5, 0, h] = -hk * sy_
-            ws[5, 0, h1 + h] = hk * cy
+            if want_jac:
+                hk = h * k
+                ws[4, 2, h] = -hk * sx_
+                ws[4, 2, h1 + h] = hk * cx
+                ws[5, 0, h] = -hk * sy_
+                ws[5, 0, h1 + h] = hk * cy
         if dense:
             # product form F = fx^T C fy over the compact function list (full basis)
             for a in range(nl):
                 ia = terms[1 + a, 0] + terms[1 + a, 1] * (hmax + 1)
                 ws[8, 0, a] = ws[4, 0, ia]
-                ws[8, 1, a] = ws[4, 2, ia]
                 ws[8, 2, a] = ws[4, 1, ia]
-                ws[8, 3, a] = ws[5, 0, ia]
+                if want_jac:
+                    ws[8, 1, a] = ws[4, 2, ia]
+                    ws[8, 3, a] = ws[5, 0, ia]
             for j in range(3):
                 ws[0, si, j] = 0.0
                 ws[1, si, j] = 0.0
@@ -177,13 +179,17 @@ def predict_ws(
                     u = 0.0
                     w = 0.0
                     row = a * nl
-                    for b in range(nl):
-                        cc = coef[si, j, row + b]
-                        u += cc * ws[8, 2, b]
-                        w += cc * ws[8, 3, b]
+                    if want_jac:
+                        for b in range(nl):
+                            cc = coef[si, j, row + b]
+                            u += cc * ws[8, 2, b]
+                            w += cc * ws[8, 3, b]
+                        fxj += ws[8, 1, a] * u
+                        fyj += ws[8, 0, a] * w
+                    else:
+                        for b in range(nl):
+                            u += coef[si, j, row + b] * ws[8, 2, b]
                     fj += ws[8, 0, a] * u
-                    fxj += ws[8, 1, a] * u
-                    fyj += ws[8, 0, a] * w
                 ws[0, si, j] += fj
                 ws[1, si, j] += fxj
                 ws[2, si, j] += fyj
@@ -198,20 +204,21 @@ def predict_ws(
                 fx = ws[4, 0, ix]
                 fy = ws[4, 1, iy]
                 phi = fx * fy
-                phx = ws[4, 2, ix] * fy
-                phy = fx * ws[5, 0, iy]
                 a0 = coef[si, 0, t]
                 a1 = coef[si, 1, t]
                 a2 = coef[si, 2, t]
                 f0 += a0 * phi
                 f1 += a1 * phi
                 f2 += a2 * phi
-                x0 += a0 * phx
-                x1 += a1 * phx
-                x2 += a2 * phx
-                y0 += a0 * phy
-                y1 += a1 * phy
-                y2 += a2 * phy
+                if want_jac:
+                    phx = ws[4, 2, ix] * fy
+                    phy = fx * ws[5, 0, iy]
+                    x0 += a0 * phx
+                    x1 += a1 * phx
+                    x2 += a2 * phx
+                    y0 += a0 * phy
+                    y1 += a1 * phy
+                    y2 += a2 * phy
             ws[0, si, 0] = f0
             ws[0, si, 1] = f1
             ws[0, si, 2] = f2
@@ -245,37 +252,121 @@ def predict_ws(
                         for b in range(4):
                             cc = map_coef[si, j, iu + a, iv + b]
                             acc += cc * wu[a] * wv[b]
-                            ax += cc * du[a] * wv[b]
-                            ay += cc * wu[a] * dv[b]
+                            if want_jac:
+                                ax += cc * du[a] * wv[b]
+                                ay += cc * wu[a] * dv[b]
                     ws[0, si, j] += acc
-                    ws[1, si, j] += ax / map_step
-                    ws[2, si, j] += ay / map_step
+                    if want_jac:
+                        ws[1, si, j] += ax / map_step
+                        ws[2, si, j] += ay / map_step
     for ci in range(ch_sensor.shape[0]):
         si = ch_sensor[ci]
         ax = ch_axis[ci]
+        if ax == 0:
+            hv = c * ws[0, si, 0] + s * ws[0, si, 1]
+        elif ax == 1:
+            hv = -s * ws[0, si, 0] + c * ws[0, si, 1]
+        else:
+            hv = ws[0, si, 2]
+        g = gain[ci]
+        h_out[ci] = offset[ci] + g * hv
+        if not want_jac:
+            continue
         gth_x = ws[1, si, 0] * ws[3, si, 0] + ws[2, si, 0] * ws[3, si, 1]
         gth_y = ws[1, si, 1] * ws[3, si, 0] + ws[2, si, 1] * ws[3, si, 1]
         if ax == 0:
-            h_out[ci] = offset[ci] + c * ws[0, si, 0] + s * ws[0, si, 1]
-            jac_out[ci, 0] = c * ws[1, si, 0] + s * ws[1, si, 1]
-            jac_out[ci, 1] = c * ws[2, si, 0] + s * ws[2, si, 1]
-            jac_out[ci, 2] = -s * ws[0, si, 0] + c * ws[0, si, 1] + c * gth_x + s * gth_y
+            jac_out[ci, 0] = g * (c * ws[1, si, 0] + s * ws[1, si, 1])
+            jac_out[ci, 1] = g * (c * ws[2, si, 0] + s * ws[2, si, 1])
+            jac_out[ci, 2] = g * (-s * ws[0, si, 0] + c * ws[0, si, 1] + c * gth_x + s * gth_y)
         elif ax == 1:
-            h_out[ci] = offset[ci] - s * ws[0, si, 0] + c * ws[0, si, 1]
-            jac_out[ci, 0] = -s * ws[1, si, 0] + c * ws[1, si, 1]
-            jac_out[ci, 1] = -s * ws[2, si, 0] + c * ws[2, si, 1]
-            jac_out[ci, 2] = -c * ws[0, si, 0] - s * ws[0, si, 1] - s * gth_x + c * gth_y
+            jac_out[ci, 0] = g * (-s * ws[1, si, 0] + c * ws[1, si, 1])
+            jac_out[ci, 1] = g * (-s * ws[2, si, 0] + c * ws[2, si, 1])
+            jac_out[ci, 2] = g * (-c * ws[0, si, 0] - s * ws[0, si, 1] - s * gth_x + c * gth_y)
         else:
-            h_out[ci] = offset[ci] + ws[0, si, 2]
-            jac_out[ci, 0] = ws[1, si, 2]
-            jac_out[ci, 1] = ws[2, si, 2]
-            jac_out[ci, 2] = ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1]
-        g = gain[ci]
-        if g != 1.0:
-            h_out[ci] = offset[ci] + g * (h_out[ci] - offset[ci])
-            jac_out[ci, 0] *= g
-            jac_out[ci, 1] *= g
-            jac_out[ci, 2] *= g
+            jac_out[ci, 0] = g * ws[1, si, 2]
+            jac_out[ci, 1] = g * ws[2, si, 2]
+            jac_out[ci, 2] = g * (ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1])
+
+
+@njit(cache=True, error_model="numpy", fastmath=True)
+def predict_ws(
+    pose,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    gain,
+    h_out,
+    jac_out,
+    outside,
+    ws,
+):
+    """Fill ``h_out`` (C,) readings in V and ``jac_out`` (C, 3) dV/d(X mm, Y mm, theta rad).
+
+    ``outside[s]`` is set to 1 where sensor s lies outside its residual map (map ignored
+    there).  ``ws`` is a work array from :func:`workspace` (no allocation per call).
+    """
+    _field(
+        pose,
+        sensor_xy,
+        terms,
+        coef,
+        offset,
+        ch_sensor,
+        ch_axis,
+        k,
+        hmax,
+        map_coef,
+        map_origin,
+        map_step,
+        map_shape,
+        gain,
+        h_out,
+        jac_out,
+        outside,
+        ws,
+        True,
+    )
+
+
+@njit(cache=True, error_model="numpy", fastmath=True)
+def predict_points(poses, n_pts, m, h_out, outside, ws):
+    """Readings only (no Jacobian) at ``poses[:n_pts]`` (K, 3) into ``h_out[:n_pts]`` (K, C).
+
+    One call for a set of nearby poses (a UKF's sigma points): they share the theta cache
+    where they share a heading, and the call's overhead.
+    """
+    sxy, terms, coef, off, ch_s, ch_a, k, hmax, mc, mo, mstep, mshape, gain = m
+    for i in range(n_pts):
+        _field(
+            poses[i],
+            sxy,
+            terms,
+            coef,
+            off,
+            ch_s,
+            ch_a,
+            k,
+            hmax,
+            mc,
+            mo,
+            mstep,
+            mshape,
+            gain,
+            h_out[i],
+            h_out,
+            outside,
+            ws,
+            False,
+        )
 
 
 @njit(cache=True)
@@ -287,10 +378,16 @@ def workspace(n_sensors, hmax):
     return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 2, 8)))
 
 
-@njit(cache=True, inline="always")  # a call through it costs nothing
+@njit(cache=True, error_model="numpy", fastmath=True)
 def predict_m(pose, m, h_out, jac_out, outside, ws):
-    """:func:`predict_ws` with the model as one ModelArrays tuple ``m``."""
-    predict_ws(
+    """:func:`predict_ws` with the model as one ModelArrays tuple ``m``.
+
+    The tuple is unpacked in here, not at the call site: taking an array out of a tuple
+    costs a reference count (an atomic add and its matching subtract), which numba prunes
+    inside a function without calls but not around a call; at every model evaluation
+    that was a third of a solver's time.
+    """
+    _field(
         pose,
         m[0],
         m[1],
@@ -309,6 +406,7 @@ def predict_m(pose, m, h_out, jac_out, outside, ws):
         jac_out,
         outside,
         ws,
+        True,
     )
 
 

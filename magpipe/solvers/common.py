@@ -212,9 +212,46 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
     Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
     returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
     """
+    step, trial, g, g1, a, a1 = ws_scratch(ws)
     return gauss_newton_core(
-        v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, False, False
+        v,
+        inv_var,
+        use,
+        pose,
+        n_dof,
+        max_iter,
+        tol_mm,
+        huber,
+        m,
+        h,
+        jac,
+        outside,
+        ws,
+        False,
+        False,
+        step,
+        trial,
+        g,
+        g1,
+        a,
+        a1,
     )
+
+
+@njit(cache=True)
+def scratch():
+    """Work arrays of the Gauss-Newton and GLSDC loops: step, trial, g, g1 (3,), a, a1 (3, 3).
+
+    A per-sample loop allocates them once and passes them down: a view into a bigger work
+    array would cost a reference count (an atomic add and subtract) at every call.
+    """
+    return np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3))
+
+
+@njit(cache=True, inline="always")
+def ws_scratch(ws):
+    """:func:`scratch` as views into planes 9-11 of a model work array (for cold paths)."""
+    return ws[9, 0], ws[9, 1], ws[9, 2], ws[9, 3], ws[10], ws[11]
 
 
 @njit(cache=True)
@@ -245,9 +282,29 @@ def linear_move(v, inv_var, use, pose, step, scale, n_dof, h, jac):
     return cost
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gauss_newton_core(
-    v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, have_h, shortcut
+    v,
+    inv_var,
+    use,
+    pose,
+    n_dof,
+    max_iter,
+    tol_mm,
+    huber,
+    m,
+    h,
+    jac,
+    outside,
+    ws,
+    have_h,
+    shortcut,
+    step,
+    trial,
+    g,
+    g1,
+    a,
+    a1,
 ):
     """:func:`gauss_newton_ws`; with ``have_h`` the caller has h, jac at ``pose`` already.
 
@@ -256,14 +313,9 @@ def gauss_newton_core(
     is below it.  With ``shortcut`` (plain least squares only), a first step that small
     is taken on the linearized model: the readings there are ``h + J step``, which differ
     from the model's by less than the step's own error, so no evaluation is spent on
-    checking it (a warm-started tracker's usual sample: one model evaluation).
+    checking it (a warm-started tracker's usual sample: one model evaluation).  ``step`` ..
+    ``a1`` are work arrays (:func:`scratch`).
     """
-    step = ws[9, 0]
-    trial = ws[9, 1]
-    g = ws[9, 2]
-    g1 = ws[9, 3]
-    a = ws[10]
-    a1 = ws[11]
     lam = 0.0
     k_curv = 2.0 * m[6]
     if not have_h:
@@ -411,13 +463,13 @@ def select_channels(v, use):
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def has_outside_noise(st, m):
     """True where the settings carry the noise to use outside the model's residual maps."""
     return st.shape[0] > N_SETTINGS and m[8].shape[2] > 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def outside_weights(pose, known, st, m, inv_var_in, inv_var, h, jac, outside, ws):
     """Set ``inv_var`` (C,): channels of sensors outside a residual map at ``pose`` (all of them
     where the pose is not ``known``) weigh with the plain model's residual (``st`` tail)."""

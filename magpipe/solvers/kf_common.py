@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import InputError
-from ..field.kernels import predict_m, workspace
+from ..field.kernels import predict_m, predict_points, workspace
 from . import common as C
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
 
@@ -257,7 +257,9 @@ def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy,
 
 
 @njit(cache=True, inline="always")
-def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
+def ekf_moments(
+    x, p, dof, na, nx, st, m, mx, my, xlin, pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, ws
+):
     """EKF: predicted readings, their covariance H P H^T and the cross-covariance P H^T.
 
     The model is linearized at ``xlin`` (the prediction ``x``, or the last estimate of an
@@ -265,7 +267,6 @@ def ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xlin):
     ``w.syy`` (C, C, without R), ``w.pxy`` (nx, C), and the model at ``xlin``: ``w.h0``
     (readings) and ``w.hmat`` (Jacobian).
     """
-    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, _, _, _, _, _, ws, _, _) = w
     measure(xlin, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy, outside, ws)
     nm = dof + na
     n_ch = h0.shape[0]
@@ -296,7 +297,36 @@ def _perm3(i):
 
 
 @njit(cache=True, inline="always")
-def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
+def ukf_moments(
+    x,
+    p,
+    dof,
+    na,
+    nx,
+    st,
+    m,
+    mx,
+    my,
+    pose3,
+    h0,
+    hmat,
+    jac,
+    hx,
+    hy,
+    jy,
+    outside,
+    yhat,
+    syy,
+    pxy,
+    lc,
+    ys,
+    ws,
+    pt,
+    lt,
+    sp,
+    hxs,
+    hys,
+):
     """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
 
     Fills the same outputs as :func:`ekf_moments` (the patent's step IV without R).  The
@@ -307,7 +337,6 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
     parts.  Only the 2 dof + 1 points that move the pose evaluate the model: the sums are
     the full sigma-point sums, computed without repeating equal terms.
     """
-    (pose3, h0, hmat, jac, hx, hy, jy, outside, yhat, syy, pxy, lc, sig, ys, hs, hms, ws, pt, lt) = w
     n_ch = h0.shape[0]
     nm = dof + na
     alpha = st[C.S_UKF_ALPHA]
@@ -343,16 +372,28 @@ def ukf_moments(x, p, dof, na, nx, st, m, mx, my, w):
             gb = x[dof + 1] + sgn * spread * lc[dof + 1, j]
             for c in range(n_ch):
                 ys[2 * j + k, c] = off[c] + ga * hx[c] + gb * hy[c]
-    for j in range(dof):  # pose columns: the model at the sigma pose
+    # pose columns: the model at the sigma poses, readings only, in one call
+    n_sp = 2 * dof
+    for j in range(dof):
         for k in range(2):
-            sgn = 1.0 if k == 0 else -1.0
-            for q in range(nx):
-                sig[q] = x[q] + sgn * spread * lc[q, j]
-            measure(
-                sig, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy, outside, ws
-            )
-            for c in range(n_ch):
-                ys[2 * j + k, c] = hs[c]
+            d = (1.0 if k == 0 else -1.0) * spread
+            r = 2 * j + k
+            sp[r, 0] = x[0] + d * lc[0, j]
+            sp[r, 1] = x[1] + d * lc[1, j]
+            sp[r, 2] = x[2] + d * lc[2, j] if dof == 3 else st[C.S_THETA_FIXED]
+    if na == 0:
+        predict_points(sp, n_sp, m, ys, outside, ws)
+    else:
+        predict_points(sp, n_sp, mx, hxs, outside, ws)
+        predict_points(sp, n_sp, my, hys, outside, ws)
+        for j in range(dof):
+            for k in range(2):
+                d = (1.0 if k == 0 else -1.0) * spread
+                r = 2 * j + k
+                ga = x[dof] + d * lc[dof, j]
+                gb = x[dof + 1] + d * lc[dof + 1, j]
+                for c in range(n_ch):
+                    ys[r, c] = off[c] + ga * hxs[r, c] + gb * hys[r, c]
     n_same = nx - nm  # velocity columns: 2 points each that read as the centre
     w0m = wm0 + 2.0 * wi * n_same
     w0c = wc0 + 2.0 * wi * n_same
@@ -581,9 +622,8 @@ def _innovation(v, inv_var, use, n_use, n_min, gate, ogate, yhat, syy, idx, su, 
 
 
 @njit(cache=True)
-def _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use):
+def _posterior(x, dof, na, st, m, mx, my, v, inv_var, use, pose3, jac, hx, hy, jy, outside, hs, hms, ws):
     """The model at state x against the used readings: (chi-square, max |r|/sigma, sum r^2)."""
-    (pose3, _, _, jac, hx, hy, jy, outside, _, _, _, _, _, _, hs, hms, ws, _, _) = w
     measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, hs, hms, jac, hx, hy, jy, outside, ws)
     chi2 = 0.0
     zmax = 0.0
@@ -776,35 +816,29 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     amp_var = st[C.S_AMP_STD] ** 2
     th_fix = st[C.S_THETA_FIXED]
     tol = st[C.S_TOL_MM]
-    # work arrays, once per batch
-    w = (
-        np.zeros(3),
-        np.zeros(n_ch),
-        np.zeros((n_ch, NM_MAX)),
-        np.zeros((n_ch, 3)),
-        np.zeros(n_ch),
-        np.zeros(n_ch),
-        np.zeros((n_ch, 3)),
-        np.zeros(n_s, dtype=np.int64),
-        np.zeros(n_ch),
-        np.zeros((n_ch, n_ch)),
-        np.zeros((NX_MAX, n_ch)),
-        np.zeros((NX_MAX, NX_MAX)),
-        np.zeros(NX_MAX),
-        np.zeros((2 * NM_MAX, n_ch)),
-        np.zeros(n_ch),
-        np.zeros((n_ch, NM_MAX)),
-        workspace(n_s, m[7]),
-        np.zeros((NX_MAX, NX_MAX)),
-        np.zeros((NX_MAX, NX_MAX)),
-    )
-    h0 = w[1]
-    hmat = w[2]
-    jac = w[3]
-    outside = w[7]
-    yhat = w[8]
-    syy = w[9]
-    pxy = w[10]
+    # work arrays, once per batch (separate arrays, not a tuple: taking an array out of a
+    # tuple costs a reference count at each use)
+    pose3 = np.zeros(3)
+    h0 = np.zeros(n_ch)
+    hmat = np.zeros((n_ch, NM_MAX))
+    jac = np.zeros((n_ch, 3))
+    hx = np.zeros(n_ch)
+    hy = np.zeros(n_ch)
+    jy = np.zeros((n_ch, 3))
+    outside = np.zeros(n_s, dtype=np.int64)
+    yhat = np.zeros(n_ch)
+    syy = np.zeros((n_ch, n_ch))
+    pxy = np.zeros((NX_MAX, n_ch))
+    lc = np.zeros((NX_MAX, NX_MAX))
+    ys = np.zeros((2 * NM_MAX, n_ch))
+    hs = np.zeros(n_ch)
+    hms = np.zeros((n_ch, NM_MAX))
+    wsk = workspace(n_s, m[7])
+    pt = np.zeros((NX_MAX, NX_MAX))
+    lt = np.zeros((NX_MAX, NX_MAX))
+    sp = np.zeros((2 * NM_MAX, 3))
+    hxs = np.zeros((2 * NM_MAX, n_ch))
+    hys = np.zeros((2 * NM_MAX, n_ch))
     use = np.zeros(n_ch, dtype=np.bool_)
     avail = np.zeros(n_ch, dtype=np.bool_)
     keep = np.zeros(n_ch, dtype=np.bool_)
@@ -920,9 +954,61 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                             for c in range(nx):
                                 p[r, c] = pm[r, c]
                     if mode == MODE_UKF:
-                        ukf_moments(x, p, dof, na, nx, st, m, mx, my, w)
+                        ukf_moments(
+                            x,
+                            p,
+                            dof,
+                            na,
+                            nx,
+                            st,
+                            m,
+                            mx,
+                            my,
+                            pose3,
+                            h0,
+                            hmat,
+                            jac,
+                            hx,
+                            hy,
+                            jy,
+                            outside,
+                            yhat,
+                            syy,
+                            pxy,
+                            lc,
+                            ys,
+                            wsk,
+                            pt,
+                            lt,
+                            sp,
+                            hxs,
+                            hys,
+                        )
                     else:
-                        ekf_moments(x, p, dof, na, nx, st, m, mx, my, w, xl)
+                        ekf_moments(
+                            x,
+                            p,
+                            dof,
+                            na,
+                            nx,
+                            st,
+                            m,
+                            mx,
+                            my,
+                            xl,
+                            pose3,
+                            h0,
+                            hmat,
+                            jac,
+                            hx,
+                            hy,
+                            jy,
+                            outside,
+                            yhat,
+                            syy,
+                            pxy,
+                            wsk,
+                        )
                     nu, nis, zmax = _innovation(
                         v,
                         inv_var,
@@ -975,7 +1061,9 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     accepted = True
                     break
                 # the posterior must explain the readings as the noise does
-                chi2, zpost, res_ss = _posterior(x, dof, na, st, m, mx, my, w, v, inv_var, use)
+                chi2, zpost, res_ss = _posterior(
+                    x, dof, na, st, m, mx, my, v, inv_var, use, pose3, jac, hx, hy, jy, outside, hs, hms, wsk
+                )
                 if chi2 <= gate * max(nu - dof, 1) and zpost <= ogate:
                     accepted = True
                     break
@@ -1035,7 +1123,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     coef_g.flat[q] = ga * mx[2].flat[q] + gb * my[2].flat[q]
             mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11], m[12])
             cost, amb, iters, n_use, n_drop = global_fix(
-                v, inv_var, use, n_avail, dof, cx, cy, st, mg, h0, jac, outside, pose, cov, keep, w[16]
+                v, inv_var, use, n_avail, dof, cx, cy, st, mg, h0, jac, outside, pose, cov, keep, wsk
             )
             if fix > 1:
                 events[C.E_REACQUIRED] += 1

@@ -22,10 +22,12 @@ from .common import (
     linear_move,
     normal_equations_into,
     outside_weights,
+    scratch,
     select_channels,
     solve_sym,
     step_norm,
     weighted_cost,
+    ws_scratch,
 )
 
 MODE_GN = 0
@@ -59,7 +61,7 @@ def glsdc_linear_iterations(q, alpha, tol_j, max_iter):
     return n, 1.0 - (1.0 - alpha) ** n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def glsdc_refine(
     v,
     inv_var,
@@ -78,6 +80,12 @@ def glsdc_refine(
     have_h,
     shortcut,
     tol_mm,
+    step,
+    trial,
+    g,
+    g1,
+    a,
+    a1,
 ):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling.
 
@@ -85,14 +93,8 @@ def glsdc_refine(
     small that the model is linear over it (its error ~ k step^2 below ``tol_mm``), the
     iterations are those on the linearized model, in closed form
     (:func:`glsdc_linear_iterations`): the same iterates and count, without evaluating
-    the model at each.
+    the model at each.  ``step`` .. ``a1`` are work arrays (:func:`magpipe.solvers.common.scratch`).
     """
-    step = ws[9, 0]
-    trial = ws[9, 1]
-    g = ws[9, 2]
-    g1 = ws[9, 3]
-    a = ws[10]
-    a1 = ws[11]
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
@@ -133,8 +135,12 @@ def glsdc_refine(
     return cost, it, converged
 
 
-@njit(cache=True)
-def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h=False):
+@njit(cache=True, inline="always")
+def _refine(
+    mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, step, trial, g, g1, a, a1
+):
+    """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; work arrays
+    ``step`` .. ``a1`` from :func:`magpipe.solvers.common.scratch`."""
     if mode == MODE_GN:
         return gauss_newton_core(
             v,
@@ -152,6 +158,12 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have
             ws,
             have_h,
             st[C.S_SHORTCUT] > 0,
+            step,
+            trial,
+            g,
+            g1,
+            a,
+            a1,
         )
     return glsdc_refine(
         v,
@@ -171,6 +183,12 @@ def _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have
         have_h,
         st[C.S_SHORTCUT] > 0,
         st[C.S_TOL_MM],
+        step,
+        trial,
+        g,
+        g1,
+        a,
+        a1,
     )
 
 
@@ -199,7 +217,10 @@ def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, w
         pose,
         ws,
     )
-    cost, iters, _ = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
+    step, trial, g, g1, a, a1 = ws_scratch(ws)
+    cost, iters, _ = _refine(
+        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
+    )
     return cost, ambiguous, iters
 
 
@@ -241,6 +262,8 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
     jac = np.zeros((n_ch, 3))
     outside = np.zeros(m[0].shape[0], dtype=np.int64)
     ws = workspace(m[0].shape[0], m[7])
+    sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1 = scratch()
+    ones = np.ones(n_ch)
     pose = np.zeros(3)
     pred = np.zeros(3)
     alt = np.zeros(3)
@@ -300,7 +323,27 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 rejected[worst] += 1
                 n_rej += 1
                 flags |= C.F_REJECTED
-            cost, iters, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, True)
+            cost, iters, conv = _refine(
+                mode,
+                v,
+                inv_var,
+                use,
+                pose,
+                n_dof,
+                st,
+                m,
+                h,
+                jac,
+                outside,
+                ws,
+                True,
+                sc_step,
+                sc_trial,
+                sc_g,
+                sc_g1,
+                sc_a,
+                sc_a1,
+            )
         else:
             cost, ambiguous, iters = _acquire(
                 mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws
@@ -315,12 +358,32 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 n_use -= 1
                 rejected[worst] += 1
                 flags |= C.F_REJECTED
-                cost, it2, conv = _refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws)
+                cost, it2, conv = _refine(
+                    mode,
+                    v,
+                    inv_var,
+                    use,
+                    pose,
+                    n_dof,
+                    st,
+                    m,
+                    h,
+                    jac,
+                    outside,
+                    ws,
+                    False,
+                    sc_step,
+                    sc_trial,
+                    sc_g,
+                    sc_g1,
+                    sc_a,
+                    sc_a1,
+                )
                 iters += it2
         # checks: residual against the noise, step against the motion
         dof_left = max(n_use - n_dof, 1)
-        normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
-        inverse_diag(ws[10], n_dof, diag)
+        normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
+        inverse_diag(sc_a, n_dof, diag)
         sig = np.sqrt(max(diag[0], 0.0) + max(diag[1], 0.0))
         bad = cost / dof_left > gate
         limit = 0.0
@@ -344,8 +407,8 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 ambiguous = amb
                 jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
             predict_m(pose, m, h, jac, outside, ws)
-            normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, ws[10], ws[9, 2])
-            inverse_diag(ws[10], n_dof, diag)
+            normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
+            inverse_diag(sc_a, n_dof, diag)
             bad = cost / dof_left > gate
         if acquired:
             flags |= C.F_ACQUIRED
@@ -360,7 +423,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
         if flags & C.F_OUTSIDE_MAP:
             events[C.E_OUTSIDE] += 1
         valid = np.isfinite(cost) and not bad
-        jres, _ = weighted_cost(v, h, np.ones(n_ch), use)
+        jres, _ = weighted_cost(v, h, ones, use)
         out[i, C.O_X] = pose[0]
         out[i, C.O_Y] = pose[1]
         out[i, C.O_TH] = pose[2]
