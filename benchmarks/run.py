@@ -186,10 +186,12 @@ def bench_memory(tmp):
     fitlog = Path(tmp) / "big_fit.parquet"
     simulate("kawato3", fitlog, trajectory="raster", duration_s=60, rate_hz=2000, seed=1)
     fit_log(fitlog, "separable", (1, 5)).model.save(model)
+    # the child's own peak: VmHWM starts afresh at exec (ru_maxrss would carry the parent's)
     code = (
-        "import resource, magpipe.estimate as e; "
+        "import re, magpipe.estimate as e; "
         f"r = e.estimate({str(log)!r}, {str(model)!r}, {str(Path(tmp) / 't.parquet')!r}, 'nls'); "
-        "print(r.samples, r.samples_per_s, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+        "hwm = re.search(r'VmHWM:\\s+(\\d+)', open('/proc/self/status').read()).group(1); "
+        "print(r.samples, r.samples_per_s, hwm)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     n, rate, rss_kb = out.stdout.split()
@@ -200,7 +202,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--big", action="store_true", help="also the 50M-sample memory check")
+    ap.add_argument("--big-only", action="store_true", help="only the 50M-sample memory check")
     args = ap.parse_args()
+    if args.big_only:
+        with tempfile.TemporaryDirectory() as tmp:
+            n, rate, rss = bench_memory(tmp)
+        print(f"streaming {n:,} samples through nls: {rate:,.0f} samples/s, peak RSS {rss:.0f} MB")
+        return
     n_mag, n_peer = (20_000, 300) if args.quick else (200_000, 2_000)
     print(
         f"magpipe benchmark on {platform.processor() or platform.machine()}, "
