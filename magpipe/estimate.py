@@ -191,7 +191,7 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
     for lg in batches:
         t = np.ascontiguousarray(lg.t_s, dtype=np.float64)
         readings = np.ascontiguousarray(screen.apply(t, lg.readings_v), dtype=np.float64)
-        out = np.empty((len(t), C.N_OUT))
+        out = np.empty((len(t), C.N_OUT), order="F")  # columns contiguous for the outputs
         carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
         cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm, settings.estimate_amplitude)
         if caltable is not None:

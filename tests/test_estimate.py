@@ -68,7 +68,10 @@ def test_solvers_agree_with_each_other(model_path, circle_log):
     b = estimate_log(lg, model, "glsdc", SolverSettings(dof=3))
     bound = crlb_std(model, a["x_mm"], a["y_mm"], a["theta_rad"], dof=3)
     d = np.abs(a["x_mm"] - b["x_mm"]) / bound[:, 0]
-    assert np.max(d) < 0.5  # the same minimum: glsdc converges to the nls solution
+    # the same minimum: glsdc converges toward the nls solution, stopping where J falls by less
+    # than tol_j (short of it after a long step, e.g. at a reversal)
+    assert np.quantile(d, 0.99) < 0.2
+    assert np.max(d) < 1.0
 
 
 def test_global_acquisition_needs_no_initial_guess(model_path, tmp_path):

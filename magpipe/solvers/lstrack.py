@@ -41,7 +41,9 @@ K_NPREV = 7  # how many previous poses are valid (0, 1, 2)
 K_T = 8  # time of the last pose
 K_TP = 9  # time of the one before
 K_GAP = 10  # samples since the last valid pose
-CARRY_SIZE = 11
+K_VS = 11  # smoothed velocity (3): nls's warm start
+CARRY_SIZE = 14
+VEL_GAIN = 0.2  # smoothing of the warm start's velocity (exponential, per sample)
 
 
 @njit(cache=True)
@@ -264,12 +266,14 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
     ws = workspace(m[0].shape[0], m[7])
     sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1 = scratch()
     ones = np.ones(n_ch)
+    v = np.zeros(n_ch)
     pose = np.zeros(3)
     pred = np.zeros(3)
     alt = np.zeros(3)
     diag = np.zeros(3)
     for i in range(n):
-        v = readings[i]
+        for c in range(n_ch):  # a copy, not a view: a view costs a reference count
+            v[c] = readings[i, c]
         flags = 0
         n_use = select_channels(v, use)
         for q in range(C.N_OUT):
@@ -314,6 +318,12 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
         if lock:
             for q in range(3):
                 pose[q] = pred[q]
+            if mode == MODE_GN and carry[K_NPREV] >= 2:
+                # warm start from a smoothed velocity: the two-pose prediction carries sqrt(5)
+                # times the noise, so its first step would more often be too long for the
+                # linear shortcut; the converged pose does not depend on the start
+                for q in range(n_dof):
+                    pose[q] = carry[K_X + q] + carry[K_VS + q] * dt_last
             # a gross outlier shows at the prediction already: drop it before it drags the fit
             predict_m(pose, m, h, jac, outside, ws)
             worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
@@ -443,6 +453,11 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events)
                 events[C.E_LOST] += 1
             continue
         # accept: shift history
+        dt_acc = t[i] - carry[K_T]
+        if lock and not jumped and carry[K_NPREV] >= 1 and dt_acc > 0:
+            g = VEL_GAIN if carry[K_NPREV] >= 2 else 1.0
+            for q in range(3):
+                carry[K_VS + q] += g * ((pose[q] - carry[K_X + q]) / dt_acc - carry[K_VS + q])
         for q in range(3):
             carry[K_PX + q] = carry[K_X + q]
             carry[K_X + q] = pose[q]
