@@ -362,17 +362,9 @@ def ukf_moments(
                 lc[_perm3(i), j] = lt[i, j]
     else:
         repair_cov(p, nx, lc)
-    # centre (also the EKF-style Jacobian, used for the posterior residual)
-    measure(x, dof, na, st[C.S_THETA_FIXED], m, mx, my, pose3, h0, hmat, jac, hx, hy, jy, outside, ws)
+    # the centre and the pose columns' points: the model's readings (no Jacobian) in one call;
+    # the centre goes last, in row 2 dof
     off = m[3]
-    for j in range(dof, nm):  # gain columns: the centre's X and Y parts, other gains
-        for k in range(2):
-            sgn = 1.0 if k == 0 else -1.0
-            ga = x[dof] + sgn * spread * lc[dof, j]
-            gb = x[dof + 1] + sgn * spread * lc[dof + 1, j]
-            for c in range(n_ch):
-                ys[2 * j + k, c] = off[c] + ga * hx[c] + gb * hy[c]
-    # pose columns: the model at the sigma poses, readings only, in one call
     n_sp = 2 * dof
     for j in range(dof):
         for k in range(2):
@@ -381,11 +373,20 @@ def ukf_moments(
             sp[r, 0] = x[0] + d * lc[0, j]
             sp[r, 1] = x[1] + d * lc[1, j]
             sp[r, 2] = x[2] + d * lc[2, j] if dof == 3 else st[C.S_THETA_FIXED]
+    sp[n_sp, 0] = x[0]
+    sp[n_sp, 1] = x[1]
+    sp[n_sp, 2] = x[2] if dof == 3 else st[C.S_THETA_FIXED]
     if na == 0:
-        predict_points(sp, n_sp, m, ys, outside, ws)
+        predict_points(sp, n_sp + 1, m, ys, outside, ws)
+        for c in range(n_ch):
+            h0[c] = ys[n_sp, c]
     else:
-        predict_points(sp, n_sp, mx, hxs, outside, ws)
-        predict_points(sp, n_sp, my, hys, outside, ws)
+        predict_points(sp, n_sp + 1, mx, hxs, outside, ws)
+        predict_points(sp, n_sp + 1, my, hys, outside, ws)
+        for c in range(n_ch):
+            hx[c] = hxs[n_sp, c]
+            hy[c] = hys[n_sp, c]
+            h0[c] = off[c] + x[dof] * hx[c] + x[dof + 1] * hy[c]
         for j in range(dof):
             for k in range(2):
                 d = (1.0 if k == 0 else -1.0) * spread
@@ -394,6 +395,13 @@ def ukf_moments(
                 gb = x[dof + 1] + d * lc[dof + 1, j]
                 for c in range(n_ch):
                     ys[r, c] = off[c] + ga * hxs[r, c] + gb * hys[r, c]
+    for j in range(dof, nm):  # gain columns: the centre's X and Y parts, other gains
+        for k in range(2):
+            sgn = 1.0 if k == 0 else -1.0
+            ga = x[dof] + sgn * spread * lc[dof, j]
+            gb = x[dof + 1] + sgn * spread * lc[dof + 1, j]
+            for c in range(n_ch):
+                ys[2 * j + k, c] = off[c] + ga * hx[c] + gb * hy[c]
     n_same = nx - nm  # velocity columns: 2 points each that read as the centre
     w0m = wm0 + 2.0 * wi * n_same
     w0c = wc0 + 2.0 * wi * n_same
@@ -638,6 +646,34 @@ def _posterior(x, dof, na, st, m, mx, my, v, inv_var, use, pose3, jac, hx, hy, j
 
 
 @njit(cache=True)
+def _linear_posterior_ss(mode, v, h0, hmat, dx, nm, nu, idx, inv_var, lsu, white, z):
+    """Sum of squared posterior residuals of a local update, linearized about the prediction.
+
+    EKF: r = v - h(x-) - H dx with its Jacobian.  UKF (no Jacobian at the centre): the linear
+    Gaussian identity r = R S^-1 nu, with S^-1 nu = L^-T (L^-1 nu) from the innovation's factor.
+    ``z`` (C,) is overwritten.
+    """
+    ss = 0.0
+    if mode == MODE_UKF:
+        for a in range(nu - 1, -1, -1):  # back substitution: L^T z = white
+            q = white[a]
+            for k in range(a + 1, nu):
+                q -= lsu[k, a] * z[k]
+            z[a] = q / lsu[a, a]
+        for a in range(nu):
+            r_ = z[a] / inv_var[idx[a]]
+            ss += r_ * r_
+        return ss
+    for a in range(nu):
+        ca = idx[a]
+        r_ = v[ca] - h0[ca]
+        for q in range(nm):
+            r_ -= hmat[ca, q] * dx[q]
+        ss += r_ * r_
+    return ss
+
+
+@njit(cache=True)
 def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, white, kg, amat, tmat, dx, lp):
     """x += K nu and the covariance update, K = Pxy S^-1 (Joseph form for the EKF).
 
@@ -847,6 +883,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     lsu = np.zeros((n_ch, n_ch))
     dinv = np.zeros(n_ch)
     white = np.zeros(n_ch)
+    zbuf = np.zeros(n_ch)
     brow = np.zeros(max(n_ch, 3))
     kg = np.zeros((NX_MAX, max(n_ch, 3)))
     amat = np.zeros((NX_MAX, NX_MAX))
@@ -1083,13 +1120,9 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                         rejected[c] += 1
                         flags |= C.F_REJECTED
                 if res_ss < 0.0:
-                    res_ss = 0.0  # posterior residual, linearized about the prediction
-                    for a in range(nu):
-                        ca = idx[a]
-                        r_ = v[ca] - h0[ca]
-                        for q in range(nm):
-                            r_ -= hmat[ca, q] * dx[q]
-                        res_ss += r_ * r_
+                    res_ss = _linear_posterior_ss(
+                        mode, v, h0, hmat, dx, nm, nu, idx, inv_var, lsu, white, zbuf
+                    )
                 o[C.O_RES] = np.sqrt(res_ss / nu)
             else:
                 # the prediction stands; lost lock after lost_n such samples in a row
