@@ -141,12 +141,11 @@ def bench_model(label, lg, model, n_mag, n_peer, rows):
             continue
         el, tr = _timed(lambda s=solver: estimate_log(sub, model, s, settings))
         res[solver] = (n_mag / el, _rmse(tr["x_mm"], tr["y_mm"], lg), tr)
-    t0 = time.process_time()
-    ls = scipy_least_squares(lg, model, n_peer)
-    ls_rate = n_peer / (time.process_time() - t0)
-    t0 = time.process_time()
-    fp = filterpy_ukf(lg, model, n_peer, settings)
-    fp_rate = n_peer / (time.process_time() - t0)
+    # the peers get the same best-of-3 as magpipe (their short runs are the noisiest)
+    el, ls = _timed(lambda: scipy_least_squares(lg, model, n_peer))
+    ls_rate = n_peer / el
+    el, fp = _timed(lambda: filterpy_ukf(lg, model, n_peer, settings))
+    fp_rate = n_peer / el
     ls_rmse = _rmse(ls[:, 0], ls[:, 1], lg, n_peer)
     fp_rmse = _rmse(fp[:, 0], fp[:, 1], lg, n_peer)
     rows.append((label, "CRLB (rms)", "", "", f"{bound[0]:.2f} / {bound[1]:.2f}", ""))
