@@ -51,7 +51,9 @@ def _bspline3(u):
 
 @njit(cache=True, error_model="numpy", fastmath=True, inline="always")
 def _field(
-    pose,
+    X,
+    Y,
+    th,
     sensor_xy,
     terms,
     coef,
@@ -71,14 +73,12 @@ def _field(
     ws,
     want_jac,
 ):
-    """The model at one pose: :func:`predict_ws`; with ``want_jac`` False, readings only
-    (``jac_out`` untouched; the derivative tables and sums are skipped).  Inlined into
-    each caller with ``want_jac`` a constant, so each copy compiles to its own loop."""
+    """The model at the pose (X mm, Y mm, th rad): :func:`predict_ws`; with ``want_jac``
+    False, readings only (``jac_out`` untouched; the derivative tables and sums are skipped).
+    Inlined into each caller with ``want_jac`` a constant, so each copy compiles to its own
+    loop.  Scalars and whole arrays only: a view (``poses[i]``) would cost a reference count."""
     n_sensors = sensor_xy.shape[0]
     n_terms = terms.shape[0]
-    X = pose[0]
-    Y = pose[1]
-    th = pose[2]
     # ws planes (indexed directly: a view per array would cost a reference count each call):
     # 0-2 F, dF/dX, dF/dY (sensor, component); 3 dP/dtheta; 4 [cos | sin](h k x), same in y,
     # their d/dx; 5 d/dy; 6 per-sensor rotation terms; 7 the theta cache; 8 dense gathers
@@ -315,7 +315,9 @@ def predict_ws(
     there).  ``ws`` is a work array from :func:`workspace` (no allocation per call).
     """
     _field(
-        pose,
+        pose[0],
+        pose[1],
+        pose[2],
         sensor_xy,
         terms,
         coef,
@@ -338,35 +340,61 @@ def predict_ws(
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def predict_points(poses, n_pts, m, h_out, outside, ws):
+def predict_points(
+    poses,
+    n_pts,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    gain,
+    h_out,
+    h_row,
+    outside,
+    ws,
+):
     """Readings only (no Jacobian) at ``poses[:n_pts]`` (K, 3) into ``h_out[:n_pts]`` (K, C).
 
-    One call for a set of nearby poses (a UKF's sigma points): they share the theta cache
-    where they share a heading, and the call's overhead.
+    One call for a set of nearby poses (a UKF's centre and sigma points): they share the
+    theta cache where they share a heading, and the call's overhead.  The model comes as
+    its arrays (not the ModelArrays tuple: passing a tuple of arrays to a call costs a
+    reference count per array); ``h_row`` (C,) is a work array.
     """
-    sxy, terms, coef, off, ch_s, ch_a, k, hmax, mc, mo, mstep, mshape, gain = m
+    n_ch = h_out.shape[1]
     for i in range(n_pts):
         _field(
-            poses[i],
-            sxy,
+            poses[i, 0],
+            poses[i, 1],
+            poses[i, 2],
+            sensor_xy,
             terms,
             coef,
-            off,
-            ch_s,
-            ch_a,
+            offset,
+            ch_sensor,
+            ch_axis,
             k,
             hmax,
-            mc,
-            mo,
-            mstep,
-            mshape,
+            map_coef,
+            map_origin,
+            map_step,
+            map_shape,
             gain,
-            h_out[i],
+            h_row,
             h_out,
             outside,
             ws,
             False,
         )
+        for c in range(n_ch):
+            h_out[i, c] = h_row[c]
 
 
 @njit(cache=True)
@@ -388,7 +416,9 @@ def predict_m(pose, m, h_out, jac_out, outside, ws):
     that was a third of a solver's time.
     """
     _field(
-        pose,
+        pose[0],
+        pose[1],
+        pose[2],
         m[0],
         m[1],
         m[2],

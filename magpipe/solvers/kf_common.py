@@ -297,48 +297,12 @@ def _perm3(i):
 
 
 @njit(cache=True, inline="always")
-def ukf_moments(
-    x,
-    p,
-    dof,
-    na,
-    nx,
-    st,
-    m,
-    mx,
-    my,
-    pose3,
-    h0,
-    hmat,
-    jac,
-    hx,
-    hy,
-    jy,
-    outside,
-    yhat,
-    syy,
-    pxy,
-    lc,
-    ys,
-    ws,
-    pt,
-    lt,
-    sp,
-    hxs,
-    hys,
-):
-    """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
+def ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp):
+    """UKF step II: the scaled sigma points' square root ``lc`` and the poses to evaluate.
 
-    Fills the same outputs as :func:`ekf_moments` (the patent's step IV without R).  The
-    sigma points are ``x`` and ``x +- sqrt(L + lambda) col_j(chol P)`` (step II).  With
-    the state ordered [pose, gains, velocity] and the lower Cholesky factor, the points
-    of the velocity columns hold the centre's pose and gains, so they read exactly as the
-    centre; those of the gain columns hold the centre's pose, so they reuse its X and Y
-    parts.  Only the 2 dof + 1 points that move the pose evaluate the model: the sums are
-    the full sigma-point sums, computed without repeating equal terms.
+    ``sp[:2 dof]`` gets the points of the pose columns, ``sp[2 dof]`` the centre.  Returns
+    (spread, wm0, wc0, wi): sqrt(L + lambda) and the Van der Merwe weights.
     """
-    n_ch = h0.shape[0]
-    nm = dof + na
     alpha = st[C.S_UKF_ALPHA]
     lam = alpha * alpha * (nx + st[C.S_UKF_KAPPA]) - nx
     if nx + lam < 1e-6:  # a kappa below -L leaves no spread
@@ -362,9 +326,6 @@ def ukf_moments(
                 lc[_perm3(i), j] = lt[i, j]
     else:
         repair_cov(p, nx, lc)
-    # the centre and the pose columns' points: the model's readings (no Jacobian) in one call;
-    # the centre goes last, in row 2 dof
-    off = m[3]
     n_sp = 2 * dof
     for j in range(dof):
         for k in range(2):
@@ -376,13 +337,31 @@ def ukf_moments(
     sp[n_sp, 0] = x[0]
     sp[n_sp, 1] = x[1]
     sp[n_sp, 2] = x[2] if dof == 3 else st[C.S_THETA_FIXED]
+    return spread, wm0, wc0, wi
+
+
+@njit(cache=True, inline="always")
+def ukf_moments(x, dof, na, nx, spread, wm0, wc0, wi, lc, off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy):
+    """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
+
+    Fills the same outputs as :func:`ekf_moments` (the patent's step IV without R).  The
+    sigma points are ``x`` and ``x +- sqrt(L + lambda) col_j(chol P)`` (step II).  With
+    the state ordered [pose, gains, velocity] and the lower Cholesky factor, the points
+    of the velocity columns hold the centre's pose and gains, so they read exactly as the
+    centre; those of the gain columns hold the centre's pose, so they reuse its X and Y
+    parts.  Only the 2 dof + 1 points that move the pose evaluate the model: the sums are
+    the full sigma-point sums, computed without repeating equal terms.
+
+    The model's readings at the points of :func:`ukf_sigma_poses` are in ``ys`` (na == 0)
+    or its X and Y parts in ``hxs``, ``hys`` (na == 2), the centre in row 2 dof.
+    """
+    n_ch = h0.shape[0]
+    nm = dof + na
+    n_sp = 2 * dof
     if na == 0:
-        predict_points(sp, n_sp + 1, m, ys, outside, ws)
         for c in range(n_ch):
             h0[c] = ys[n_sp, c]
     else:
-        predict_points(sp, n_sp + 1, mx, hxs, outside, ws)
-        predict_points(sp, n_sp + 1, my, hys, outside, ws)
         for c in range(n_ch):
             hx[c] = hxs[n_sp, c]
             hy[c] = hys[n_sp, c]
@@ -875,6 +854,14 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     sp = np.zeros((2 * NM_MAX, 3))
     hxs = np.zeros((2 * NM_MAX, n_ch))
     hys = np.zeros((2 * NM_MAX, n_ch))
+    h_row = np.zeros(n_ch)
+    # the model's arrays, out of their tuples once (passing a tuple to a call, or taking an
+    # array out of one, costs a reference count per array: per sample, half the UKF's time)
+    m_sxy, m_terms, m_coef, m_off, m_chs, m_cha, m_k, m_hmax, m_mc, m_mo, m_mstep, m_mshape, m_gain = m
+    mx_coef = mx[2]
+    mx_off = mx[3]
+    my_coef = my[2]
+    my_off = my[3]
     use = np.zeros(n_ch, dtype=np.bool_)
     avail = np.zeros(n_ch, dtype=np.bool_)
     keep = np.zeros(n_ch, dtype=np.bool_)
@@ -991,35 +978,93 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                             for c in range(nx):
                                 p[r, c] = pm[r, c]
                     if mode == MODE_UKF:
+                        spread, wm0, wc0, wi = ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp)
+                        n_pts = 2 * dof + 1
+                        if na == 0:
+                            predict_points(
+                                sp,
+                                n_pts,
+                                m_sxy,
+                                m_terms,
+                                m_coef,
+                                m_off,
+                                m_chs,
+                                m_cha,
+                                m_k,
+                                m_hmax,
+                                m_mc,
+                                m_mo,
+                                m_mstep,
+                                m_mshape,
+                                m_gain,
+                                ys,
+                                h_row,
+                                outside,
+                                wsk,
+                            )
+                        else:
+                            predict_points(
+                                sp,
+                                n_pts,
+                                m_sxy,
+                                m_terms,
+                                mx_coef,
+                                mx_off,
+                                m_chs,
+                                m_cha,
+                                m_k,
+                                m_hmax,
+                                m_mc,
+                                m_mo,
+                                m_mstep,
+                                m_mshape,
+                                m_gain,
+                                hxs,
+                                h_row,
+                                outside,
+                                wsk,
+                            )
+                            predict_points(
+                                sp,
+                                n_pts,
+                                m_sxy,
+                                m_terms,
+                                my_coef,
+                                my_off,
+                                m_chs,
+                                m_cha,
+                                m_k,
+                                m_hmax,
+                                m_mc,
+                                m_mo,
+                                m_mstep,
+                                m_mshape,
+                                m_gain,
+                                hys,
+                                h_row,
+                                outside,
+                                wsk,
+                            )
                         ukf_moments(
                             x,
-                            p,
                             dof,
                             na,
                             nx,
-                            st,
-                            m,
-                            mx,
-                            my,
-                            pose3,
+                            spread,
+                            wm0,
+                            wc0,
+                            wi,
+                            lc,
+                            m_off,
                             h0,
-                            hmat,
-                            jac,
                             hx,
                             hy,
-                            jy,
-                            outside,
+                            ys,
+                            hxs,
+                            hys,
                             yhat,
                             syy,
                             pxy,
-                            lc,
-                            ys,
-                            wsk,
-                            pt,
-                            lt,
-                            sp,
-                            hxs,
-                            hys,
                         )
                     else:
                         ekf_moments(
