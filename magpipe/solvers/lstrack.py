@@ -95,7 +95,8 @@ def glsdc_refine(
     small that the model is linear over it (its error ~ k step^2 below ``tol_mm``), the
     remaining iterations are those of the linearized model, in closed form
     (:func:`glsdc_linear_iterations`), without evaluating the model at each (the count can
-    differ by one where J's fall is at ``tol_j``; tests/test_estimate.py bounds the effect).  ``step`` .. ``a1`` are work arrays (:func:`magpipe.solvers.common.scratch`).
+    differ by one where J's fall is at ``tol_j``; tests/test_estimate.py bounds the effect).
+    ``step`` .. ``a1`` are work arrays (:func:`magpipe.solvers.common.scratch`).
     """
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)
