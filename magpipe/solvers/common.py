@@ -265,6 +265,14 @@ def step_norm(step, n_dof):
     return smax
 
 
+@njit(cache=True, inline="always")
+def step_error_mm(smax, k):
+    """Bound on the error a Gauss-Newton step of size ``smax`` (mm) leaves: 2 k smax^2, with k
+    the fundamental's wavenumber (the model's curvature over the step).  The test of both
+    convergence and the linear shortcut (nls and glsdc)."""
+    return 2.0 * k * smax * smax
+
+
 @njit(cache=True)
 def linear_move(v, inv_var, use, pose, step, scale, n_dof, h, jac):
     """Move ``pose`` by ``scale * step`` on the model linearized at ``pose``: h += J dx.
@@ -317,7 +325,6 @@ def gauss_newton_core(
     ``a1`` are work arrays (:func:`scratch`).
     """
     lam = 0.0
-    k_curv = 2.0 * m[6]
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
@@ -331,7 +338,7 @@ def gauss_newton_core(
         if not solve_sym(a, g, n_dof, step):
             break
         smax = step_norm(step, n_dof)
-        if shortcut and it == 1 and huber == 0.0 and k_curv * smax * smax < tol_mm:
+        if shortcut and it == 1 and huber == 0.0 and step_error_mm(smax, m[6]) < tol_mm:
             cost = linear_move(v, inv_var, use, pose, step, 1.0, n_dof, h, jac)
             converged = True
             break
@@ -348,7 +355,7 @@ def gauss_newton_core(
             a, a1 = a1, a
             g, g1 = g1, g
             lam = 0.0 if lam < 1e-3 else lam * 0.1
-            if smax < tol_mm or (lam == 0.0 and k_curv * smax * smax < tol_mm):
+            if smax < tol_mm or (lam == 0.0 and step_error_mm(smax, m[6]) < tol_mm):
                 converged = True
                 break
         else:

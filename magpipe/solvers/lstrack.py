@@ -25,6 +25,7 @@ from .common import (
     scratch,
     select_channels,
     solve_sym,
+    step_error_mm,
     step_norm,
     weighted_cost,
     ws_scratch,
@@ -109,7 +110,7 @@ def glsdc_refine(
             break
         if shortcut and huber == 0.0:
             smax = step_norm(step, n_dof)
-            if 2.0 * m[6] * smax * smax < tol_mm:
+            if step_error_mm(smax, m[6]) < tol_mm:
                 q = 0.0
                 for i in range(n_dof):
                     q += g[i] * step[i]
