@@ -23,9 +23,10 @@ import numpy as np
 from numba import njit
 
 from ..errors import InputError
-from ..field.kernels import predict_m, predict_points, workspace
+from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
+from .kf_nominal import ekf_nominal, ukf_nominal
 
 __all__ = [
     "CARRY_SIZE",
@@ -223,8 +224,9 @@ def cv_predict(x, p, dof, na, nx, dt, q_lin, q_ang, amp_var):
 # -- measurement model --------------------------------------------------------------------
 
 
-# the model evaluations and moments are inlined (numba IR): called through a function
-# boundary they cost the UKF a quarter of its time
+# measure and ekf_moments take the model as tuples and are inlined (numba IR): a tuple of
+# arrays passed through a function boundary costs a reference count per array; the UKF's
+# functions take arrays only, which cost nothing to pass
 @njit(cache=True, inline="always")
 def measure(x, dof, na, theta_fixed, m, mx, my, pose3, h, hmat, jac, hx, hy, jy, outside, ws):
     """Readings ``h`` (C,) in V at state ``x`` and their Jacobian ``hmat`` (C, dof + na).
@@ -296,7 +298,7 @@ def _perm3(i):
     return 2 if i == 0 else (i - 1 if i < 3 else i)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp):
     """UKF step II: the scaled sigma points' square root ``lc`` and the poses to evaluate.
 
@@ -340,7 +342,7 @@ def ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp):
     return spread, wm0, wc0, wi
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def ukf_moments(x, dof, na, nx, spread, wm0, wc0, wi, lc, off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy):
     """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
 
@@ -871,6 +873,10 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     dinv = np.zeros(n_ch)
     white = np.zeros(n_ch)
     zbuf = np.zeros(n_ch)
+    q3 = np.zeros((NX_MAX, 6))
+    var = np.zeros(n_ch)  # 1 / inv_var
+    for c in range(n_ch):
+        var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
     brow = np.zeros(max(n_ch, 3))
     kg = np.zeros((NX_MAX, max(n_ch, 3)))
     amat = np.zeros((NX_MAX, NX_MAX))
@@ -940,11 +946,82 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
         fix = 0 if lock and sig_pos <= LOCAL_FRAC * pitch else (2 if lock else 1)
         valid = False
         iters = 1
-        if fix == 0:
+        fast = False
+        nis_fast = np.inf
+        if fix == 0 and na == 0:
+            # the nominal update (all channels, one pass) in its own code: nearly every sample
+            if has_out_noise:
+                for c in range(n_ch):
+                    var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
+            if mode == MODE_UKF:
+                spread, wm0, wc0, wi = ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp)
+                predict_points(
+                    sp,
+                    2 * dof + 1,
+                    m_sxy,
+                    m_terms,
+                    m_coef,
+                    m_off,
+                    m_chs,
+                    m_cha,
+                    m_k,
+                    m_hmax,
+                    m_mc,
+                    m_mo,
+                    m_mstep,
+                    m_mshape,
+                    m_gain,
+                    ys,
+                    h_row,
+                    outside,
+                    wsk,
+                )
+                ukf_moments(
+                    x, dof, 0, nx, spread, wm0, wc0, wi, lc, m_off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy
+                )
+                fast, nis_fast, res_ss, nu, repair = ukf_nominal(
+                    x, p, nx, v, var, avail, gate, ogate, yhat, syy, pxy, idx, lsu, dinv, white, kg, zbuf
+                )
+            else:
+                pose3[0] = x[0]
+                pose3[1] = x[1]
+                pose3[2] = x[2] if dof == 3 else th_fix
+                predict_ws(
+                    pose3,
+                    m_sxy,
+                    m_terms,
+                    m_coef,
+                    m_off,
+                    m_chs,
+                    m_cha,
+                    m_k,
+                    m_hmax,
+                    m_mc,
+                    m_mo,
+                    m_mstep,
+                    m_mshape,
+                    m_gain,
+                    h0,
+                    jac,
+                    outside,
+                    wsk,
+                )
+                fast, nis_fast, res_ss, nu, repair = ekf_nominal(
+                    x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3
+                )
+            if fast:
+                if repair:
+                    repair_cov(p, nx, lp)
+                o[C.O_NIS] = nis_fast
+                o[C.O_RES] = np.sqrt(res_ss / nu)
+                n_use = nu
+                valid = True
+                bad = 0
+        if fix == 0 and not fast:
             # hypotheses in turn: nominal; outlier channels (dropped, worst first); a maneuver
             # (all channels, velocity prior added).  The EKF iterates the latter two (Gauss-
             # Newton on the posterior, an iterated EKF): a maneuver moves the pose by more
-            # than one linearization holds.
+            # than one linearization holds.  Without gains the nominal one was tried above.
             for r in range(nx):
                 x0[r] = x[r]
                 for c in range(nx):
@@ -953,9 +1030,9 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             accepted = False
             nu = 0
             nis = np.inf
-            nis0 = np.inf
-            iters = 0
-            for hyp in range(3):
+            nis0 = nis_fast
+            iters = 1 if na == 0 else 0
+            for hyp in range(1 if na == 0 else 0, 3):
                 for c in range(n_ch):
                     use[c] = avail[c]
                 n_use = n_avail
@@ -1183,7 +1260,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                         # otherwise be looked for metres away)
                         for k in range(dof):
                             x[dof + na + k] = 0.0
-        elif 0 < bad < lost_n:
+        elif fix > 0 and 0 < bad < lost_n:
             fix = 0  # a global fix failed a moment ago: retry every lost_n samples
             bad += 1
             flags |= C.F_PREDICTED

@@ -1,0 +1,232 @@
+"""The Kalman filters' nominal update: all channels, no outliers, no maneuver, one pass.
+
+Nearly every sample of a run takes this update, so it has its own code, specialized to
+the state [pose (dof), velocity (dof)] (no amplitude gains). :func:`magpipe.solvers.
+kf_common.kf_track` tries it first and uses its general hypotheses only where it is
+rejected. Both functions leave ``x`` and ``p`` alone when they reject the update.
+
+EKF, in information form: the readings depend on the pose alone (H = [Hp 0]), so with
+R diagonal the update needs only dof x dof algebra. With ``Info = Hp^T R^-1 Hp``,
+``g = Hp^T R^-1 nu`` and ``T = I + Info Ppp`` (eigenvalues >= 1, so always invertible)::
+
+    K nu = P[:, pose] T^-1 g
+    P+   = P - P[:, pose] (T^-1 Info) P[pose, :]          (T^-1 Info is symmetric)
+    NIS  = nu^T R^-1 nu - g^T Ppp T^-1 g
+
+which equal the covariance form's K = P H^T S^-1, (I - K H) P and nu^T S^-1 nu (the
+matrix inversion lemma), at a fraction of the cost of factoring S (C x C).
+
+UKF: S = Syy + R has full rank, so it is factored (Cholesky); the rest as in
+:func:`magpipe.solvers.kf_common._apply_gain`, without divisions or square roots where
+squared comparisons do.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = ["ekf_nominal", "ukf_nominal"]
+
+
+@njit(cache=True)
+def _cov_ok(p, nx):
+    """True where the diagonal of p is positive and finite (else kf_track repairs p)."""
+    for r in range(nx):
+        if not (p[r, r] > 0.0 and np.isfinite(p[r, r])):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3):
+    """EKF update with all available channels at the model ``h0``, ``jac`` of the prediction.
+
+    Accepted where the NIS is within ``gate`` per channel and every normalized
+    innovation within ``ogate`` (as kf_track's nominal hypothesis). Returns (accepted,
+    NIS, sum of squared posterior residuals linearized about the prediction, channels,
+    covariance needs repair); ``q3`` (nx, 6) is scratch.
+    """
+    n_ch = v.shape[0]
+    three = dof == 3
+    p00 = p[0, 0]
+    p01 = p[0, 1]
+    p11 = p[1, 1]
+    p02 = p[0, 2] if three else 0.0
+    p12 = p[1, 2] if three else 0.0
+    p22 = p[2, 2] if three else 0.0
+    i00 = i01 = i02 = i11 = i12 = i22 = 0.0
+    g0 = g1 = g2 = 0.0
+    chi = 0.0
+    nu = 0
+    og2 = ogate * ogate
+    zfail = False
+    for c in range(n_ch):
+        if avail[c]:
+            w = inv_var[c]
+            r = v[c] - h0[c]
+            a0 = jac[c, 0]
+            a1 = jac[c, 1]
+            a2 = jac[c, 2] if three else 0.0
+            # S_cc = Hp_c Ppp Hp_c^T + R_c: the normalized innovation test, squared
+            s = a0 * (a0 * p00 + 2.0 * (a1 * p01 + a2 * p02)) + a1 * (a1 * p11 + 2.0 * a2 * p12)
+            s += a2 * a2 * p22 + var[c]
+            if r * r > og2 * s:
+                zfail = True
+            wr = w * r
+            chi += wr * r
+            g0 += a0 * wr
+            g1 += a1 * wr
+            g2 += a2 * wr
+            w0 = w * a0
+            w1 = w * a1
+            i00 += w0 * a0
+            i01 += w0 * a1
+            i02 += w0 * a2
+            i11 += w1 * a1
+            i12 += w1 * a2
+            i22 += w * a2 * a2
+            nu += 1
+    # T = I + Info Ppp, 3 x 3 (at dof 2 its third row and column are the identity's)
+    t00 = 1.0 + i00 * p00 + i01 * p01 + i02 * p02
+    t01 = i00 * p01 + i01 * p11 + i02 * p12
+    t02 = i00 * p02 + i01 * p12 + i02 * p22
+    t10 = i01 * p00 + i11 * p01 + i12 * p02
+    t11 = 1.0 + i01 * p01 + i11 * p11 + i12 * p12
+    t12 = i01 * p02 + i11 * p12 + i12 * p22
+    t20 = i02 * p00 + i12 * p01 + i22 * p02
+    t21 = i02 * p01 + i12 * p11 + i22 * p12
+    t22 = 1.0 + i02 * p02 + i12 * p12 + i22 * p22
+    c00 = t11 * t22 - t12 * t21
+    c01 = t02 * t21 - t01 * t22
+    c02 = t01 * t12 - t02 * t11
+    c10 = t12 * t20 - t10 * t22
+    c11 = t00 * t22 - t02 * t20
+    c12 = t02 * t10 - t00 * t12
+    c20 = t10 * t21 - t11 * t20
+    c21 = t01 * t20 - t00 * t21
+    c22 = t00 * t11 - t01 * t10
+    det = t00 * c00 + t01 * c10 + t02 * c20
+    if not (det >= 0.5 and np.isfinite(det)) or nu == 0:  # det >= 1 in exact arithmetic
+        return False, np.inf, 0.0, nu, False
+    rd = 1.0 / det
+    # y = T^-1 g; the pose step Ppp y
+    y0 = rd * (c00 * g0 + c01 * g1 + c02 * g2)
+    y1 = rd * (c10 * g0 + c11 * g1 + c12 * g2)
+    y2 = rd * (c20 * g0 + c21 * g1 + c22 * g2)
+    d0 = p00 * y0 + p01 * y1 + p02 * y2
+    d1 = p01 * y0 + p11 * y1 + p12 * y2
+    d2 = p02 * y0 + p12 * y1 + p22 * y2
+    nis = chi - (g0 * d0 + g1 * d1 + g2 * d2)
+    if zfail or not nis <= gate * nu:
+        return False, nis, 0.0, nu, False
+    # E = T^-1 Info (symmetric; averaged against rounding)
+    e00 = rd * (c00 * i00 + c01 * i01 + c02 * i02)
+    e11 = rd * (c10 * i01 + c11 * i11 + c12 * i12)
+    e22 = rd * (c20 * i02 + c21 * i12 + c22 * i22)
+    e01 = 0.5 * rd * (c00 * i01 + c01 * i11 + c02 * i12 + c10 * i00 + c11 * i01 + c12 * i02)
+    e02 = 0.5 * rd * (c00 * i02 + c01 * i12 + c02 * i22 + c20 * i00 + c21 * i01 + c22 * i02)
+    e12 = 0.5 * rd * (c10 * i02 + c11 * i12 + c12 * i22 + c20 * i01 + c21 * i11 + c22 * i12)
+    # Q = P[:, pose] E and the step P[:, pose] y, from a copy of P's pose columns
+    for r in range(nx):
+        b0 = p[r, 0]
+        b1 = p[r, 1]
+        b2 = p[r, 2] if three else 0.0
+        q3[r, 3] = b0
+        q3[r, 4] = b1
+        q3[r, 5] = b2
+        q3[r, 0] = b0 * e00 + b1 * e01 + b2 * e02
+        q3[r, 1] = b0 * e01 + b1 * e11 + b2 * e12
+        q3[r, 2] = b0 * e02 + b1 * e12 + b2 * e22
+        x[r] += b0 * y0 + b1 * y1 + b2 * y2
+    for r in range(nx):
+        for c in range(r + 1):
+            s = p[r, c] - (q3[r, 0] * q3[c, 3] + q3[r, 1] * q3[c, 4] + q3[r, 2] * q3[c, 5])
+            p[r, c] = s
+            p[c, r] = s
+    ss = 0.0
+    for c in range(n_ch):
+        if avail[c]:
+            r = v[c] - h0[c] - jac[c, 0] * d0 - jac[c, 1] * d1
+            if three:
+                r -= jac[c, 2] * d2
+            ss += r * r
+    return True, nis, ss, nu, not _cov_ok(p, nx)
+
+
+@njit(cache=True, error_model="numpy")
+def ukf_nominal(x, p, nx, v, var, avail, gate, ogate, yhat, syy, pxy, idx, lsu, dinv, white, kg, z):
+    """UKF update with all available channels from the sigma points' ``yhat``, ``syy``, ``pxy``.
+
+    Accepted as :func:`ekf_nominal`. Returns (accepted, NIS, sum of squared posterior
+    residuals r = R S^-1 nu, channels, False); the work arrays are overwritten.
+    """
+    n_ch = v.shape[0]
+    nu = 0
+    for c in range(n_ch):
+        if avail[c]:
+            idx[nu] = c
+            nu += 1
+    if nu == 0:
+        return False, np.inf, 0.0, nu, False
+    og2 = ogate * ogate
+    zfail = False
+    # L = chol(S), S = Syy + R over the used channels; dinv holds 1 / L_aa
+    for a in range(nu):
+        ca = idx[a]
+        for b in range(a + 1):
+            s = syy[ca, idx[b]]
+            if a == b:
+                s += var[ca]
+                r = v[ca] - yhat[ca]
+                if r * r > og2 * s:
+                    zfail = True
+            for k in range(b):
+                s -= lsu[a, k] * lsu[b, k]
+            if a == b:
+                if not (s > 0.0):
+                    return False, np.inf, 0.0, nu, False  # kf_track's general path factors with jitter
+                d = np.sqrt(s)
+                lsu[a, a] = d
+                dinv[a] = 1.0 / d
+            else:
+                lsu[a, b] = s * dinv[b]
+    nis = 0.0
+    for a in range(nu):  # white = L^-1 nu
+        q = v[idx[a]] - yhat[idx[a]]
+        for k in range(a):
+            q -= lsu[a, k] * white[k]
+        q *= dinv[a]
+        white[a] = q
+        nis += q * q
+    if zfail or not nis <= gate * nu:
+        return False, nis, 0.0, nu, False
+    # W = L^-1 Pxy^T (rows of kg hold W^T): x += W^T white, P -= W^T W
+    for r in range(nx):
+        s = 0.0
+        for a in range(nu):
+            q = pxy[r, idx[a]]
+            for k in range(a):
+                q -= lsu[a, k] * kg[r, k]
+            q *= dinv[a]
+            kg[r, a] = q
+            s += q * white[a]
+        x[r] += s
+    for r in range(nx):
+        for c in range(r + 1):
+            s = 0.0
+            for a in range(nu):
+                s += kg[r, a] * kg[c, a]
+            p[r, c] -= s
+            if c != r:
+                p[c, r] = p[r, c]
+    ss = 0.0
+    for a in range(nu - 1, -1, -1):  # z = L^-T white = S^-1 nu; r = R z
+        q = white[a]
+        for k in range(a + 1, nu):
+            q -= lsu[k, a] * z[k]
+        q *= dinv[a]
+        z[a] = q
+        r_ = q * var[idx[a]]
+        ss += r_ * r_
+    return True, nis, ss, nu, False
