@@ -59,3 +59,19 @@ def test_with_gap_follows_laplace_decay():
     t = m.terms
     i5 = np.flatnonzero(t[:, 0] == 5)[0]
     assert m2.coef[0, 0, i5] == pytest.approx(m.coef[0, 0, i5] * np.exp(-5 * k))
+
+
+def test_kernel_cos_sin_from_cached_angles_is_exact_to_rounding():
+    from magpipe.field.kernels import _cos_sin_near, workspace
+
+    ws = workspace(3, 5)
+    rng = np.random.default_rng(4)
+    # random angles, the cells' edges (u - g = +-0.05) and far from zero (a metre of travel)
+    edges = np.arange(-20, 21) * 0.1
+    u = np.r_[rng.uniform(-130, 130, 2000), edges + 0.05, edges - 0.05]
+    got = np.array([_cos_sin_near(x, ws, 1) for x in u])
+    np.testing.assert_allclose(got[:, 0], np.cos(u), rtol=0, atol=4e-16)
+    np.testing.assert_allclose(got[:, 1], np.sin(u), rtol=0, atol=4e-16)
+    # the same angle gives the same bits whatever was evaluated before
+    fresh = workspace(3, 5)
+    assert _cos_sin_near(u[7], fresh, 1) == tuple(got[7])

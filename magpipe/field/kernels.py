@@ -49,6 +49,31 @@ def _bspline3(u):
     return w0, w1, w2, w3, d0, d1, d2, d3
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _cos_sin_near(u, ws, row):
+    """(cos u, sin u) as the angle sum of the nearest multiple g of 0.1 rad and u - g.
+
+    cos g, sin g are cached in ``ws[7, row]``: solvers evaluate the model at nearby poses
+    (iterations, sigma points, the next sample), so most calls find g there and take the
+    Taylor series of u - g (to its 9th and 10th power, exact to rounding within 0.05 rad)
+    instead of two calls of the libm functions.  The result depends on u alone, not on
+    what was evaluated before (a run gives the same numbers in any batching).
+    """
+    g = np.floor(u * 10.0 + 0.5) * 0.1
+    if ws[7, row, 3] != 1.0 or ws[7, row, 0] != g:
+        ws[7, row, 0] = g
+        ws[7, row, 1] = np.cos(g)
+        ws[7, row, 2] = np.sin(g)
+        ws[7, row, 3] = 1.0
+    e = u - g
+    e2 = e * e
+    se = e * (1.0 - e2 / 6.0 * (1.0 - e2 / 20.0 * (1.0 - e2 / 42.0 * (1.0 - e2 / 72.0))))
+    ce = 1.0 - e2 / 2.0 * (1.0 - e2 / 12.0 * (1.0 - e2 / 30.0 * (1.0 - e2 / 56.0 * (1.0 - e2 / 90.0))))
+    c0 = ws[7, row, 1]
+    s0 = ws[7, row, 2]
+    return c0 * ce - s0 * se, s0 * ce + c0 * se
+
+
 @njit(cache=True, error_model="numpy", fastmath=True, inline="always")
 def _field(
     X,
@@ -81,7 +106,8 @@ def _field(
     n_terms = terms.shape[0]
     # ws planes (indexed directly: a view per array would cost a reference count each call):
     # 0-2 F, dF/dX, dF/dY (sensor, component); 3 dP/dtheta; 4 [cos | sin](h k x), same in y,
-    # their d/dx; 5 d/dy; 6 per-sensor rotation terms; 7 the theta cache; 8 dense gathers
+    # their d/dx; 5 d/dy; 6 per-sensor rotation terms; 7 the theta cache (row 0) and the
+    # reference angles of k X, k Y (rows 1, 2); 8 dense gathers
     h1 = hmax + 1
     dense = terms[0, 0] < 0
     nl = terms[0, 1] if dense else 0
@@ -119,10 +145,8 @@ def _field(
             ws[6, si, 7] = j1
     c = ws[7, 0, 2]
     s = ws[7, 0, 3]
-    ckx = np.cos(k * X)
-    skx = np.sin(k * X)
-    cky = np.cos(k * Y)
-    sky = np.sin(k * Y)
+    ckx, skx = _cos_sin_near(k * X, ws, 1)
+    cky, sky = _cos_sin_near(k * Y, ws, 2)
     use_map = map_coef.shape[2] > 0
     for si in range(n_sensors):
         j0 = int(ws[6, si, 6])
