@@ -9,9 +9,10 @@ series over the sensor's world position ``P = (X, Y) + R(theta) d_s``::
     F_sj(P) = sum_t coef[s, j, t] * trig(sx_t, m_t k Px) * trig(sy_t, n_t k Py)
 
 with ``trig(0, .) = cos`` and ``trig(1, .) = sin``, ``k = 2 pi / pitch``.  A full
-basis (every product) comes in its dense product form instead: ``terms[0] = (-1, L, 0, 0)``,
+basis (every product) comes in its dense product form instead: ``terms[0] = (-1, L, Lp, 0)``,
 ``terms[1:L+1]`` the compact function list ``(m, sx, m, sx)`` and ``coef[s, j]`` the
-flattened L x L matrix C with ``F = f_x^T C f_y`` (regular loops, no index per term).  A channel
+flattened L x Lp matrix C with ``F = f_x^T C f_y`` (regular loops, no index per term; rows
+padded with zeros to Lp, a multiple of 4, so that they vectorize without a remainder).  A channel
 reads the body-frame component of its sensor's field, times its gain, plus an offset::
 
     x axis:  off + g (cos(theta) F_x + sin(theta) F_y)
@@ -167,11 +168,14 @@ def _field(
             ws[4, 2, h1] = 0.0
             ws[5, 0, 0] = 0.0
             ws[5, 0, h1] = 0.0
+        # the recursion runs in registers (reading back the table would wait on its stores)
+        cx = 1.0
+        sx_ = 0.0
+        cy = 1.0
+        sy_ = 0.0
         for h in range(1, hmax + 1):
-            cx = ws[4, 0, h - 1] * c1x - ws[4, 0, h1 + h - 1] * s1x
-            sx_ = ws[4, 0, h1 + h - 1] * c1x + ws[4, 0, h - 1] * s1x
-            cy = ws[4, 1, h - 1] * c1y - ws[4, 1, h1 + h - 1] * s1y
-            sy_ = ws[4, 1, h1 + h - 1] * c1y + ws[4, 1, h - 1] * s1y
+            cx, sx_ = cx * c1x - sx_ * s1x, sx_ * c1x + cx * s1x
+            cy, sy_ = cy * c1y - sy_ * s1y, sy_ * c1y + cy * s1y
             ws[4, 0, h] = cx
             ws[4, 0, h1 + h] = sx_
             ws[4, 1, h] = cy
@@ -191,32 +195,49 @@ def _field(
                 if want_jac:
                     ws[8, 1, a] = ws[4, 2, ia]
                     ws[8, 3, a] = ws[5, 0, ia]
+            nlp = terms[0, 2]
+            for b in range(nl, nlp):
+                ws[8, 2, b] = 0.0
+                ws[8, 3, b] = 0.0
             for j in range(3):
                 ws[0, si, j] = 0.0
                 ws[1, si, j] = 0.0
                 ws[2, si, j] = 0.0
-            for j in range(j0, j1 + 1):
-                fj = 0.0
-                fxj = 0.0
-                fyj = 0.0
+            # two components a pass (they share the loads of f_y): per row a the dot products
+            # u = C[a] . f_y (and C[a] . df_y), then F = sum f_x[a] u
+            j = j0
+            while j <= j1:
+                jb = j + 1 if j < j1 else j
+                f0 = f1 = x0 = x1 = y0 = y1 = 0.0
                 for a in range(nl):
-                    u = 0.0
-                    w = 0.0
-                    row = a * nl
+                    base = a * nlp
+                    u0 = u1 = w0 = w1 = 0.0
+                    for b in range(nlp):
+                        yb = ws[8, 2, b]
+                        c0 = coef[si, j, base + b]
+                        c1 = coef[si, jb, base + b]
+                        u0 += c0 * yb
+                        u1 += c1 * yb
+                        if want_jac:
+                            db = ws[8, 3, b]
+                            w0 += c0 * db
+                            w1 += c1 * db
+                    fa = ws[8, 0, a]
+                    f0 += fa * u0
+                    f1 += fa * u1
                     if want_jac:
-                        for b in range(nl):
-                            cc = coef[si, j, row + b]
-                            u += cc * ws[8, 2, b]
-                            w += cc * ws[8, 3, b]
-                        fxj += ws[8, 1, a] * u
-                        fyj += ws[8, 0, a] * w
-                    else:
-                        for b in range(nl):
-                            u += coef[si, j, row + b] * ws[8, 2, b]
-                    fj += ws[8, 0, a] * u
-                ws[0, si, j] += fj
-                ws[1, si, j] += fxj
-                ws[2, si, j] += fyj
+                        da = ws[8, 1, a]
+                        x0 += da * u0
+                        x1 += da * u1
+                        y0 += fa * w0
+                        y1 += fa * w1
+                ws[0, si, j] = f0
+                ws[1, si, j] = x0
+                ws[2, si, j] = y0
+                ws[0, si, jb] = f1
+                ws[1, si, jb] = x1
+                ws[2, si, jb] = y1
+                j += 2
         else:
             # all three components in registers (coefficients of unused ones are zero)
             f0 = f1 = f2 = 0.0
@@ -427,7 +448,7 @@ def workspace(n_sensors, hmax):
 
     Planes 0-8 are the kernel's; planes 9-11 are scratch for the solvers' small systems.
     """
-    return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 2, 8)))
+    return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 4, 8)))
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)

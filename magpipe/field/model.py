@@ -315,10 +315,11 @@ def _dense_form(terms, coef, harmonics):
     funcs = [(0, 0)] + [(h, sx) for h in sorted(harmonics) for sx in (0, 1)]
     index = {f: i for i, f in enumerate(funcs)}
     nl = len(funcs)
-    dense = np.zeros(coef.shape[:2] + (nl * nl,))
+    nlp = -(-nl // 4) * 4  # rows padded with zeros to a multiple of 4
+    dense = np.zeros(coef.shape[:2] + (nl * nlp,))
     for t, (m, sx, n, sy) in enumerate(terms):
-        dense[:, :, index[(m, sx)] * nl + index[(n, sy)]] = coef[:, :, t]
-    head = np.array([[-1, nl, 0, 0]] + [[m, sx, m, sx] for m, sx in funcs], dtype=np.int64)
+        dense[:, :, index[(m, sx)] * nlp + index[(n, sy)]] = coef[:, :, t]
+    head = np.array([[-1, nl, nlp, 0]] + [[m, sx, m, sx] for m, sx in funcs], dtype=np.int64)
     return head, dense
 
 

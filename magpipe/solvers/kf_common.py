@@ -71,9 +71,9 @@ def amplitude_arrays(arrays):
     ``offset + hX + hY``; the patent's amplitudes A, B scale ``hX``, ``hY``.
     """
     terms = arrays.terms
-    if terms[0, 0] < 0:  # dense product form: coef[..., a * L + b], x function a
+    if terms[0, 0] < 0:  # dense product form: coef[..., a * Lp + b], x function a
         nl = int(terms[0, 1])
-        in_x = np.repeat((terms[1 : nl + 1, 0] > 0).astype(np.float64), nl)
+        in_x = np.repeat((terms[1 : nl + 1, 0] > 0).astype(np.float64), int(terms[0, 2]))
     else:
         in_x = (terms[:, 0] > 0).astype(np.float64)
     zero = np.zeros_like(arrays.offset)
