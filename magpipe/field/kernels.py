@@ -108,7 +108,8 @@ def _field(
     # ws planes (indexed directly: a view per array would cost a reference count each call):
     # 0-2 F, dF/dX, dF/dY (sensor, component); 3 dP/dtheta; 4 [cos | sin](h k x), same in y,
     # their d/dx; 5 d/dy; 6 per-sensor rotation terms; 7 the theta cache (row 0) and the
-    # reference angles of k X, k Y (rows 1, 2); 8 dense gathers
+    # reference angles of k X, k Y (rows 1, 2), the key of planes 12-14 (row 3); 8 dense
+    # gathers; 12-14 the dense rows' products C[a] . f_y per component (readings only)
     h1 = hmax + 1
     dense = terms[0, 0] < 0
     nl = terms[0, 1] if dense else 0
@@ -149,6 +150,13 @@ def _field(
     ckx, skx = _cos_sin_near(k * X, ws, 1)
     cky, sky = _cos_sin_near(k * Y, ws, 2)
     use_map = map_coef.shape[2] > 0
+    # the row products u of the last readings-only call are valid at its Y and theta
+    reuse_u = False
+    if dense and not want_jac:
+        reuse_u = ws[7, 3, 3] == 1.0 and ws[7, 3, 0] == Y and ws[7, 3, 1] == th
+        ws[7, 3, 0] = Y
+        ws[7, 3, 1] = th
+        ws[7, 3, 3] = 1.0
     for si in range(n_sensors):
         j0 = int(ws[6, si, 6])
         j1 = int(ws[6, si, 7])
@@ -204,8 +212,17 @@ def _field(
                 ws[1, si, j] = 0.0
                 ws[2, si, j] = 0.0
             # two components a pass (they share the loads of f_y): per row a the dot products
-            # u = C[a] . f_y (and C[a] . df_y), then F = sum f_x[a] u
-            j = j0
+            # u = C[a] . f_y (and C[a] . df_y), then F = sum f_x[a] u.  Readings-only calls
+            # keep u (planes 12-14) for the next pose at the same Y and theta (predict_points)
+            if not want_jac and reuse_u:
+                for j in range(j0, j1 + 1):
+                    fj = 0.0
+                    for a in range(nl):
+                        fj += ws[8, 0, a] * ws[12 + j, si, a]
+                    ws[0, si, j] = fj
+                j = j1 + 1
+            else:
+                j = j0
             while j <= j1:
                 jb = j + 1 if j < j1 else j
                 f0 = f1 = x0 = x1 = y0 = y1 = 0.0
@@ -225,6 +242,9 @@ def _field(
                     fa = ws[8, 0, a]
                     f0 += fa * u0
                     f1 += fa * u1
+                    if not want_jac:
+                        ws[12 + j, si, a] = u0
+                        ws[12 + jb, si, a] = u1
                     if want_jac:
                         da = ws[8, 1, a]
                         x0 += da * u0
@@ -414,6 +434,7 @@ def predict_points(
     reference count per array); ``h_row`` (C,) is a work array.
     """
     n_ch = h_out.shape[1]
+    ws[7, 3, 3] = 0.0  # no row products from before this call: results depend on its poses alone
     for i in range(n_pts):
         _field(
             poses[i, 0],
@@ -446,9 +467,10 @@ def predict_points(
 def workspace(n_sensors, hmax):
     """Work array for :func:`predict_ws` (one per thread of calls; holds a theta cache).
 
-    Planes 0-8 are the kernel's; planes 9-11 are scratch for the solvers' small systems.
+    Planes 0-8 and 12-14 are the kernel's; planes 9-11 are scratch for the solvers' small
+    systems.
     """
-    return np.zeros((12, max(n_sensors, 4), max(2 * hmax + 4, 8)))
+    return np.zeros((15, max(n_sensors, 4), max(2 * hmax + 4, 8)))
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)

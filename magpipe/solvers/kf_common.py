@@ -25,6 +25,7 @@ from numba import njit
 from ..errors import InputError
 from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
+from .borrow import borrow
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
 from .kf_nominal import ekf_nominal, ukf_nominal
 
@@ -37,6 +38,7 @@ __all__ = [
     "check_kalman",
     "kalman_batch",
     "kf_track",
+    "kf_work",
 ]
 
 MODE_EKF = 0
@@ -106,7 +108,8 @@ def kalman_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, ou
         mx, my = amplitude_arrays(arrays)
     else:
         mx = my = arrays
-    kf_track(mode, t_s, readings_v, inv_var, arrays, mx, my, settings_arr, carry, out, rejected, events)
+    work = kf_work(readings_v.shape[1], arrays.sensor_xy.shape[0], arrays.hmax)
+    kf_track(mode, t_s, readings_v, inv_var, arrays, mx, my, settings_arr, carry, out, rejected, events, work)
     return carry
 
 
@@ -293,41 +296,39 @@ def ekf_moments(
 
 
 @njit(cache=True)
-def _perm3(i):
-    """State index of row i of the (theta, x, y, rest) order."""
-    return 2 if i == 0 else (i - 1 if i < 3 else i)
+def _perm(i, dof):
+    """State index of row i of the sigma points' order: (theta, y, x, rest) or (y, x, rest)."""
+    if i >= dof:
+        return i
+    return dof - 1 - i
 
 
 @njit(cache=True)
-def ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp):
-    """UKF step II: the scaled sigma points' square root ``lc`` and the poses to evaluate.
-
-    ``sp[:2 dof]`` gets the points of the pose columns, ``sp[2 dof]`` the centre.  Returns
-    (spread, wm0, wc0, wi): sqrt(L + lambda) and the Van der Merwe weights.
-    """
+def ukf_weights(st, nx):
+    """The scaled sigma points' spread sqrt(L + lambda) and Van der Merwe weights (wm0, wc0, wi)."""
     alpha = st[C.S_UKF_ALPHA]
     lam = alpha * alpha * (nx + st[C.S_UKF_KAPPA]) - nx
     if nx + lam < 1e-6:  # a kappa below -L leaves no spread
         lam = 1e-6 - nx
-    spread = np.sqrt(nx + lam)
     wm0 = lam / (nx + lam)
-    wc0 = wm0 + 1.0 - alpha * alpha + st[C.S_UKF_BETA]
-    wi = 0.5 / (nx + lam)
-    if dof == 3:
-        # the square root in the order (theta, x, y): the points of the x and y columns keep
-        # the centre's heading, whose rotation the model caches
-        for i in range(nx):
-            for j in range(nx):
-                pt[i, j] = p[_perm3(i), _perm3(j)]
-        if repair_cov(pt, nx, lt) != 0:
-            for i in range(nx):
-                for j in range(nx):
-                    p[_perm3(i), _perm3(j)] = pt[i, j]
-        for i in range(nx):
-            for j in range(nx):
-                lc[_perm3(i), j] = lt[i, j]
+    return np.sqrt(nx + lam), wm0, wm0 + 1.0 - alpha * alpha + st[C.S_UKF_BETA], 0.5 / (nx + lam)
+
+
+@njit(cache=True)
+def ukf_sigma_poses(x, p, dof, nx, spread, theta_fixed, permute, lc, pt, lt, sp):
+    """UKF step II: the scaled sigma points' square root ``lc`` and the poses to evaluate.
+
+    ``sp[:2 dof]`` gets the points of the pose columns, ``sp[2 dof]`` the centre
+    (``spread`` from :func:`ukf_weights`).  With ``permute`` the square root is taken in
+    the order (theta, y, x): the lower factor's last pose column moves x alone, so its
+    points share the centre's y and heading, which the model reuses (the full basis's
+    row products, the rotation); else in the state's order.
+    """
+    if not permute:
+        if not _chol_try(p, nx, 0.0, lc):  # p is symmetric but for rounding: chol averages
+            repair_cov(p, nx, lc)
     else:
-        repair_cov(p, nx, lc)
+        _sqrt_permuted(p, dof, nx, lc, pt, lt)
     n_sp = 2 * dof
     for j in range(dof):
         for k in range(2):
@@ -335,11 +336,25 @@ def ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp):
             r = 2 * j + k
             sp[r, 0] = x[0] + d * lc[0, j]
             sp[r, 1] = x[1] + d * lc[1, j]
-            sp[r, 2] = x[2] + d * lc[2, j] if dof == 3 else st[C.S_THETA_FIXED]
+            sp[r, 2] = x[2] + d * lc[2, j] if dof == 3 else theta_fixed
     sp[n_sp, 0] = x[0]
     sp[n_sp, 1] = x[1]
-    sp[n_sp, 2] = x[2] if dof == 3 else st[C.S_THETA_FIXED]
-    return spread, wm0, wc0, wi
+    sp[n_sp, 2] = x[2] if dof == 3 else theta_fixed
+
+
+@njit(cache=True)
+def _sqrt_permuted(p, dof, nx, lc, pt, lt):
+    """Lower Cholesky factor of p in the order of :func:`_perm`, rows in the state's order."""
+    for i in range(nx):
+        for j in range(nx):
+            pt[i, j] = p[_perm(i, dof), _perm(j, dof)]
+    if not _chol_try(pt, nx, 0.0, lt) and repair_cov(pt, nx, lt) != 0:
+        for i in range(nx):
+            for j in range(nx):
+                p[_perm(i, dof), _perm(j, dof)] = pt[i, j]
+    for i in range(nx):
+        for j in range(nx):
+            lc[_perm(i, dof), j] = lt[i, j]
 
 
 @njit(cache=True)
@@ -524,10 +539,11 @@ def max_drop(n_use, dof):
 
 
 @njit(cache=True)
-def _pose_std(p, dof):
-    s = max(np.sqrt(max(p[0, 0], 0.0)), np.sqrt(max(p[1, 1], 0.0)))
+def _pose_var(p, dof):
+    """The largest position variance, mm^2 (theta's at THETA_ARM_MM)."""
+    s = max(p[0, 0], p[1, 1], 0.0)
     if dof == 3:
-        s = max(s, THETA_ARM_MM * np.sqrt(max(p[2, 2], 0.0)))
+        s = max(s, THETA_ARM_MM * THETA_ARM_MM * p[2, 2])
     return s
 
 
@@ -778,7 +794,47 @@ def _reset_pose(x, p, nx, dof, na, pose, cov):
 
 
 @njit(cache=True)
-def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected, events):
+def kf_work(n_ch, n_s, hmax):
+    """The work arrays :func:`kf_track` uses per sample, allocated by its caller.
+
+    kf_track takes borrowed views of them (:mod:`magpipe.solvers.borrow`): no reference
+    counting per call, which is safe because the caller holds the tuple for the call.
+    """
+    return (
+        np.zeros(3),  # pose3
+        np.zeros(n_ch),  # h0
+        np.zeros((n_ch, 3)),  # jac
+        np.zeros(n_ch),  # hx
+        np.zeros(n_ch),  # hy
+        np.zeros(n_s, dtype=np.int64),  # outside
+        np.zeros(n_ch),  # yhat
+        np.zeros((n_ch, n_ch)),  # syy
+        np.zeros((NX_MAX, n_ch)),  # pxy
+        np.zeros((NX_MAX, NX_MAX)),  # lc
+        np.zeros((2 * NM_MAX, n_ch)),  # ys
+        workspace(n_s, hmax),  # wsk
+        np.zeros((NX_MAX, NX_MAX)),  # pt
+        np.zeros((NX_MAX, NX_MAX)),  # lt
+        np.zeros((2 * NM_MAX, 3)),  # sp
+        np.zeros((2 * NM_MAX, n_ch)),  # hxs
+        np.zeros((2 * NM_MAX, n_ch)),  # hys
+        np.zeros(n_ch),  # h_row
+        np.zeros(n_ch, dtype=np.bool_),  # avail
+        np.zeros(n_ch, dtype=np.int64),  # idx
+        np.zeros((n_ch, n_ch)),  # lsu
+        np.zeros(n_ch),  # dinv
+        np.zeros(n_ch),  # white
+        np.zeros(n_ch),  # zbuf
+        np.zeros((NX_MAX, 6)),  # q3
+        np.zeros(n_ch),  # var
+        np.zeros((NX_MAX, max(n_ch, 3))),  # kg
+        np.zeros(NX_MAX),  # x
+        np.zeros((NX_MAX, NX_MAX)),  # p
+    )
+
+
+@njit(cache=True)
+def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected, events, work):
     """Filter a batch of samples (EKF or UKF by ``mode``); fills ``out``, updates ``carry``.
 
     ``mx``, ``my`` are the model's X and Y parts (:func:`amplitude_arrays`) when
@@ -833,52 +889,70 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     amp_var = st[C.S_AMP_STD] ** 2
     th_fix = st[C.S_THETA_FIXED]
     tol = st[C.S_TOL_MM]
+    spread, wm0, wc0, wi = ukf_weights(st, nx)
+    # sigma points that share y and heading pay off with the full basis (and for the heading)
+    permute = dof == 3 or m[1][0, 0] < 0
     # work arrays, once per batch (separate arrays, not a tuple: taking an array out of a
     # tuple costs a reference count at each use)
-    pose3 = np.zeros(3)
-    h0 = np.zeros(n_ch)
+    pose3 = borrow(work[0])
+    h0 = borrow(work[1])
     hmat = np.zeros((n_ch, NM_MAX))
-    jac = np.zeros((n_ch, 3))
-    hx = np.zeros(n_ch)
-    hy = np.zeros(n_ch)
+    jac = borrow(work[2])
+    hx = borrow(work[3])
+    hy = borrow(work[4])
     jy = np.zeros((n_ch, 3))
-    outside = np.zeros(n_s, dtype=np.int64)
-    yhat = np.zeros(n_ch)
-    syy = np.zeros((n_ch, n_ch))
-    pxy = np.zeros((NX_MAX, n_ch))
-    lc = np.zeros((NX_MAX, NX_MAX))
-    ys = np.zeros((2 * NM_MAX, n_ch))
+    outside = borrow(work[5])
+    yhat = borrow(work[6])
+    syy = borrow(work[7])
+    pxy = borrow(work[8])
+    lc = borrow(work[9])
+    ys = borrow(work[10])
     hs = np.zeros(n_ch)
     hms = np.zeros((n_ch, NM_MAX))
-    wsk = workspace(n_s, m[7])
-    pt = np.zeros((NX_MAX, NX_MAX))
-    lt = np.zeros((NX_MAX, NX_MAX))
-    sp = np.zeros((2 * NM_MAX, 3))
-    hxs = np.zeros((2 * NM_MAX, n_ch))
-    hys = np.zeros((2 * NM_MAX, n_ch))
-    h_row = np.zeros(n_ch)
+    wsk = borrow(work[11])
+    pt = borrow(work[12])
+    lt = borrow(work[13])
+    sp = borrow(work[14])
+    hxs = borrow(work[15])
+    hys = borrow(work[16])
+    h_row = borrow(work[17])
     # the model's arrays, out of their tuples once (passing a tuple to a call, or taking an
     # array out of one, costs a reference count per array: per sample, half the UKF's time)
-    m_sxy, m_terms, m_coef, m_off, m_chs, m_cha, m_k, m_hmax, m_mc, m_mo, m_mstep, m_mshape, m_gain = m
-    mx_coef = mx[2]
-    mx_off = mx[3]
-    my_coef = my[2]
-    my_off = my[3]
+    # borrowed (see borrow.py): the caller holds m, mx, my, readings, out and work
+    m_k = m[6]
+    m_hmax = m[7]
+    m_mstep = m[10]
+    m_sxy = borrow(m[0])
+    m_terms = borrow(m[1])
+    m_coef = borrow(m[2])
+    m_off = borrow(m[3])
+    m_chs = borrow(m[4])
+    m_cha = borrow(m[5])
+    m_mc = borrow(m[8])
+    m_mo = borrow(m[9])
+    m_mshape = borrow(m[11])
+    m_gain = borrow(m[12])
+    mx_coef = borrow(mx[2])
+    mx_off = borrow(mx[3])
+    my_coef = borrow(my[2])
+    my_off = borrow(my[3])
+    readings_b = borrow(readings)
+    out_b = borrow(out)
     use = np.zeros(n_ch, dtype=np.bool_)
-    avail = np.zeros(n_ch, dtype=np.bool_)
+    avail = borrow(work[18])
     keep = np.zeros(n_ch, dtype=np.bool_)
-    idx = np.zeros(n_ch, dtype=np.int64)
+    idx = borrow(work[19])
     su = np.zeros((n_ch, n_ch))
-    lsu = np.zeros((n_ch, n_ch))
-    dinv = np.zeros(n_ch)
-    white = np.zeros(n_ch)
-    zbuf = np.zeros(n_ch)
-    q3 = np.zeros((NX_MAX, 6))
-    var = np.zeros(n_ch)  # 1 / inv_var
+    lsu = borrow(work[20])
+    dinv = borrow(work[21])
+    white = borrow(work[22])
+    zbuf = borrow(work[23])
+    q3 = borrow(work[24])
+    var = borrow(work[25])  # 1 / inv_var
     for c in range(n_ch):
         var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
     brow = np.zeros(max(n_ch, 3))
-    kg = np.zeros((NX_MAX, max(n_ch, 3)))
+    kg = borrow(work[26])
     amat = np.zeros((NX_MAX, NX_MAX))
     tmat = np.zeros((NX_MAX, NX_MAX))
     lp = np.zeros((NX_MAX, NX_MAX))
@@ -898,15 +972,15 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     lost = carry[K_LOST] > 0
     t_state = carry[K_T]
     bad = int(carry[K_BAD])
-    x = np.zeros(NX_MAX)
-    p = np.zeros((NX_MAX, NX_MAX))
+    x = borrow(work[27])
+    p = borrow(work[28])
     for a in range(NX_MAX):
         x[a] = carry[K_X + a]
         for b in range(NX_MAX):
             p[a, b] = carry[K_P + a * NX_MAX + b]
     for i in range(n):
-        v = readings[i]
-        o = out[i]
+        v = readings_b[i]
+        o = out_b[i]
         for q in range(C.N_OUT):
             o[q] = np.nan
         flags = 0
@@ -917,13 +991,13 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             if avail[c]:
                 n_avail += 1
         n_use = n_avail
-        sig_pos = np.inf
+        var_pos = np.inf  # the largest position variance, mm^2
         dt = 0.0
         if lock:
             dt = max(t[i] - t_state, 0.0)
             cv_predict(x, p, dof, na, nx, dt, q_lin, q_ang, amp_var)
             t_state = t[i]
-            sig_pos = _pose_std(p, dof)
+            var_pos = _pose_var(p, dof)
         if has_out_noise:
             pose_out[0] = x[0]
             pose_out[1] = x[1]
@@ -933,7 +1007,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             flags |= C.F_PREDICTED
             if lock:
                 _write(o, x, p, dof, na, th_fix)
-                if sig_pos > PERIOD_FRAC * pitch:
+                if var_pos > (PERIOD_FRAC * pitch) ** 2:
                     flags |= C.F_PERIOD_UNCERTAIN
             o[C.O_ITER] = 0
             o[C.O_VALID] = 0.0
@@ -943,7 +1017,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             continue
         n_keep = max(min_ch, n_avail - max_drop(n_avail, dof))
         # 0 local update, 1 start, 2 prediction too uncertain for a local update, 3 lost lock
-        fix = 0 if lock and sig_pos <= LOCAL_FRAC * pitch else (2 if lock else 1)
+        fix = 0 if lock and var_pos <= (LOCAL_FRAC * pitch) ** 2 else (2 if lock else 1)
         valid = False
         iters = 1
         fast = False
@@ -954,7 +1028,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 for c in range(n_ch):
                     var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
             if mode == MODE_UKF:
-                spread, wm0, wc0, wi = ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp)
+                ukf_sigma_poses(x, p, dof, nx, spread, th_fix, permute, lc, pt, lt, sp)
                 predict_points(
                     sp,
                     2 * dof + 1,
@@ -1055,7 +1129,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                             for c in range(nx):
                                 p[r, c] = pm[r, c]
                     if mode == MODE_UKF:
-                        spread, wm0, wc0, wi = ukf_sigma_poses(x, p, dof, nx, st, lc, pt, lt, sp)
+                        ukf_sigma_poses(x, p, dof, nx, spread, th_fix, permute, lc, pt, lt, sp)
                         n_pts = 2 * dof + 1
                         if na == 0:
                             predict_points(
@@ -1309,7 +1383,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 else:
                     _reset_pose(x, p, nx, dof, na, pose, cov)
                 repair_cov(p, nx, lp)
-                if fix > 1 and sig_pos > PERIOD_FRAC * pitch:
+                if fix > 1 and var_pos > (PERIOD_FRAC * pitch) ** 2:
                     flags |= C.F_PERIOD_UNCERTAIN
                 lock = True
                 lost = False
@@ -1334,7 +1408,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 events[C.E_LOST] += 1
         if lock:
             _write(o, x, p, dof, na, th_fix)
-            if sig_pos > PERIOD_FRAC * pitch and not valid:
+            if var_pos > (PERIOD_FRAC * pitch) ** 2 and not valid:
                 flags |= C.F_PERIOD_UNCERTAIN
         elif fix_pose:  # no lock yet: show the failed fix, not valid
             o[C.O_X] = pose[0]
