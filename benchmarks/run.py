@@ -35,7 +35,7 @@ from magpipe.simulate import simulate  # noqa: E402
 from magpipe.solvers.base import SolverSettings  # noqa: E402
 
 
-def _timed(fn, repeat=3):
+def _timed(fn, repeat=5):
     best = np.inf
     out = None
     for _ in range(repeat):

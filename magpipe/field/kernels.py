@@ -176,14 +176,16 @@ def _field(
             ws[4, 2, h1] = 0.0
             ws[5, 0, 0] = 0.0
             ws[5, 0, h1] = 0.0
-        # the recursion runs in registers (reading back the table would wait on its stores)
-        cx = 1.0
-        sx_ = 0.0
-        cy = 1.0
-        sy_ = 0.0
-        for h in range(1, hmax + 1):
-            cx, sx_ = cx * c1x - sx_ * s1x, sx_ * c1x + cx * s1x
-            cy, sy_ = cy * c1y - sy_ * s1y, sy_ * c1y + cy * s1y
+        # the recursion runs in registers (reading back the table would wait on its stores);
+        # a full basis of odd harmonics only (terms[0, 3] == 1) steps by 2 h over odd h
+        cx, sx_, cy, sy_ = c1x, s1x, c1y, s1y
+        ca, sa, cb, sb = c1x, s1x, c1y, s1y
+        step = 1
+        if dense and terms[0, 3] == 1:
+            ca, sa = c1x * c1x - s1x * s1x, 2.0 * c1x * s1x
+            cb, sb = c1y * c1y - s1y * s1y, 2.0 * c1y * s1y
+            step = 2
+        for h in range(1, hmax + 1, step):
             ws[4, 0, h] = cx
             ws[4, 0, h1 + h] = sx_
             ws[4, 1, h] = cy
@@ -194,6 +196,8 @@ def _field(
                 ws[4, 2, h1 + h] = hk * cx
                 ws[5, 0, h] = -hk * sy_
                 ws[5, 0, h1 + h] = hk * cy
+            cx, sx_ = cx * ca - sx_ * sa, sx_ * ca + cx * sa
+            cy, sy_ = cy * cb - sy_ * sb, sy_ * cb + cy * sb
         if dense:
             # product form F = fx^T C fy over the compact function list (full basis)
             for a in range(nl):

@@ -319,7 +319,8 @@ def _dense_form(terms, coef, harmonics):
     dense = np.zeros(coef.shape[:2] + (nl * nlp,))
     for t, (m, sx, n, sy) in enumerate(terms):
         dense[:, :, index[(m, sx)] * nlp + index[(n, sy)]] = coef[:, :, t]
-    head = np.array([[-1, nl, nlp, 0]] + [[m, sx, m, sx] for m, sx in funcs], dtype=np.int64)
+    odd = int(all(h % 2 == 1 for h in harmonics))  # the kernel then steps over odd harmonics
+    head = np.array([[-1, nl, nlp, odd]] + [[m, sx, m, sx] for m, sx in funcs], dtype=np.int64)
     return head, dense
 
 
