@@ -10,7 +10,8 @@ and because the velocity predicts across a jump the count survives a phase step 
 pi per sample.  Only the measurement moments differ between the filters
 (:func:`ekf_moments` linearizes at the prediction, :func:`ukf_moments` propagates
 sigma points through the model); everything around them is shared in
-:func:`kf_track`.
+:func:`kf_track`.  Without amplitude gains the nominal update (all channels, one pass,
+nearly every sample) runs in :mod:`magpipe.solvers.kf_nominal`'s specialized code first.
 
 Process noise is white acceleration in continuous time (std ``q``) integrated over
 the sample interval ``dt`` per axis: ``Q = q^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]]``;
@@ -846,7 +847,8 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     fix as a measurement of the pose.  Otherwise update locally, trying in turn:
 
     1. all channels, accepted when the NIS is within ``S_RES_GATE`` per channel (a
-       chi-square bound) and every normalized innovation within ``S_OUTLIER_GATE``;
+       chi-square bound) and every normalized innovation within ``S_OUTLIER_GATE``
+       (:mod:`magpipe.solvers.kf_nominal` without gains);
     2. outliers: channels dropped worst first (a few at most, ``F_REJECTED``);
     3. a maneuver: all channels, the velocity as uncertain as at a fix (a reversal in
        one sample, say); the EKF iterates this update (an iterated EKF).
