@@ -14,11 +14,13 @@ view, and never borrow a temporary.
 
 from __future__ import annotations
 
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["borrow"]
+from ..field.model import ModelArrays
+
+__all__ = ["borrow", "borrow_model"]
 
 
 @intrinsic
@@ -41,3 +43,23 @@ def borrow(typingctx, arr):
         return dst._getvalue()
 
     return arr(arr), codegen
+
+
+@njit(cache=True)
+def borrow_model(m):
+    """The ModelArrays tuple ``m`` with every array borrowed (its scalars as they are)."""
+    return ModelArrays(
+        borrow(m[0]),
+        borrow(m[1]),
+        borrow(m[2]),
+        borrow(m[3]),
+        borrow(m[4]),
+        borrow(m[5]),
+        m[6],
+        m[7],
+        borrow(m[8]),
+        borrow(m[9]),
+        m[10],
+        borrow(m[11]),
+        borrow(m[12]),
+    )

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .base import Solver
-from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_track
+from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_batch
 
 
 class GLSDC(Solver):
@@ -12,5 +12,6 @@ class GLSDC(Solver):
     carry_size = CARRY_SIZE
 
     def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
-        ls_track(MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events)
-        return carry
+        return ls_batch(
+            MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
+        )

@@ -26,7 +26,7 @@ from numba import njit
 from ..errors import InputError
 from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
-from .borrow import borrow
+from .borrow import borrow, borrow_model
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
 from .kf_nominal import ekf_nominal, ukf_nominal
 
@@ -921,23 +921,14 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     # the model's arrays, out of their tuples once (passing a tuple to a call, or taking an
     # array out of one, costs a reference count per array: per sample, half the UKF's time)
     # borrowed (see borrow.py): the caller holds m, mx, my, readings, out and work
-    m_k = m[6]
-    m_hmax = m[7]
-    m_mstep = m[10]
-    m_sxy = borrow(m[0])
-    m_terms = borrow(m[1])
-    m_coef = borrow(m[2])
-    m_off = borrow(m[3])
-    m_chs = borrow(m[4])
-    m_cha = borrow(m[5])
-    m_mc = borrow(m[8])
-    m_mo = borrow(m[9])
-    m_mshape = borrow(m[11])
-    m_gain = borrow(m[12])
-    mx_coef = borrow(mx[2])
-    mx_off = borrow(mx[3])
-    my_coef = borrow(my[2])
-    my_off = borrow(my[3])
+    m = borrow_model(m)
+    mx = borrow_model(mx)
+    my = borrow_model(my)
+    m_sxy, m_terms, m_coef, m_off, m_chs, m_cha, m_k, m_hmax, m_mc, m_mo, m_mstep, m_mshape, m_gain = m
+    mx_coef = mx[2]
+    mx_off = mx[3]
+    my_coef = my[2]
+    my_off = my[3]
     readings_b = borrow(readings)
     out_b = borrow(out)
     use = np.zeros(n_ch, dtype=np.bool_)

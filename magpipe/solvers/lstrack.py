@@ -14,6 +14,7 @@ from numba import njit
 
 from ..field.kernels import predict_m, workspace
 from . import common as C
+from .borrow import borrow, borrow_model
 from .common import (
     acquire_ws,
     gauss_newton_core,
@@ -22,7 +23,6 @@ from .common import (
     linear_move,
     normal_equations_into,
     outside_weights,
-    scratch,
     select_channels,
     solve_sym,
     step_error_mm,
@@ -246,33 +246,78 @@ def _worst_channel(v, h, inv_var, use):
     return worst, z1, z2
 
 
+def ls_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+    """Run :func:`ls_track` on one batch with work arrays of its own (:func:`ls_work`)."""
+    work = ls_work(readings_v.shape[1], arrays.sensor_xy.shape[0], arrays.hmax)
+    ls_track(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events, work)
+    return carry
+
+
 @njit(cache=True)
-def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events):
+def ls_work(n_ch, n_s, hmax):
+    """The work arrays :func:`ls_track` uses per sample, allocated by its caller.
+
+    ls_track takes borrowed views of them (:mod:`magpipe.solvers.borrow`): no reference
+    counting per call, which is safe because the caller holds the tuple for the call.
+    """
+    return (
+        np.zeros(n_ch, dtype=np.bool_),  # use
+        np.zeros(n_ch),  # h
+        np.zeros((n_ch, 3)),  # jac
+        np.zeros(n_s, dtype=np.int64),  # outside
+        workspace(n_s, hmax),  # ws
+        np.zeros(3),  # sc_step
+        np.zeros(3),  # sc_trial
+        np.zeros(3),  # sc_g
+        np.zeros(3),  # sc_g1
+        np.zeros((3, 3)),  # sc_a
+        np.zeros((3, 3)),  # sc_a1
+        np.ones(n_ch),  # ones
+        np.zeros(n_ch),  # v
+        np.zeros(3),  # pose
+        np.zeros(3),  # pred
+        np.zeros(3),  # alt
+        np.zeros(3),  # diag
+        np.zeros(n_ch),  # iv
+    )
+
+
+@njit(cache=True)
+def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events, work):
     """Track a batch of samples; fills ``out`` and updates ``carry`` in place.
 
     ``st`` may carry, after its N_SETTINGS entries, one inverse variance per channel to use
     where the channel's sensor lies outside the model's residual map.
     """
+    # borrowed views (no reference counts per call): the caller holds m and work
+    m = borrow_model(m)
     has_out_noise = has_outside_noise(st, m)
-    iv = inv_var_in.copy()
+    iv = borrow(work[17])
+    for c in range(iv.shape[0]):
+        iv[c] = inv_var_in[c]
     inv_var = iv
     n, n_ch = readings.shape
     n_dof = int(st[C.S_DOF])
     gate = st[C.S_RES_GATE]
     outlier_gate = st[C.S_OUTLIER_GATE]
     min_ch = int(st[C.S_MIN_CHANNELS])
-    use = np.zeros(n_ch, dtype=np.bool_)
-    h = np.zeros(n_ch)
-    jac = np.zeros((n_ch, 3))
-    outside = np.zeros(m[0].shape[0], dtype=np.int64)
-    ws = workspace(m[0].shape[0], m[7])
-    sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1 = scratch()
-    ones = np.ones(n_ch)
-    v = np.zeros(n_ch)
-    pose = np.zeros(3)
-    pred = np.zeros(3)
-    alt = np.zeros(3)
-    diag = np.zeros(3)
+    use = borrow(work[0])
+    h = borrow(work[1])
+    jac = borrow(work[2])
+    outside = borrow(work[3])
+    ws = borrow(work[4])
+    sc_step = borrow(work[5])
+    sc_trial = borrow(work[6])
+    sc_g = borrow(work[7])
+    sc_g1 = borrow(work[8])
+    sc_a = borrow(work[9])
+    sc_a1 = borrow(work[10])
+    ones = borrow(work[11])
+    v = borrow(work[12])
+    pose = borrow(work[13])
+    pred = borrow(work[14])
+    alt = borrow(work[15])
+    diag = borrow(work[16])
     for i in range(n):
         for c in range(n_ch):  # a copy, not a view: a view costs a reference count
             v[c] = readings[i, c]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .base import Solver
-from .lstrack import CARRY_SIZE, MODE_GN, ls_track
+from .lstrack import CARRY_SIZE, MODE_GN, ls_batch
 
 
 class NLS(Solver):
@@ -12,5 +12,4 @@ class NLS(Solver):
     carry_size = CARRY_SIZE
 
     def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
-        ls_track(MODE_GN, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events)
-        return carry
+        return ls_batch(MODE_GN, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events)
