@@ -61,16 +61,20 @@ def test_ekf_information_form_equals_covariance_form(dof, seed):
 def test_ukf_nominal_equals_covariance_form(dof):
     x, p, nx, sigma, h, nu = _case(dof, 7)
     rng = np.random.default_rng(8)
+    lc = np.zeros((NX_MAX, NX_MAX))
+    lc[:nx, :nx] = np.linalg.cholesky(p[:nx, :nx])
+    dy = np.zeros((NX_MAX, N_CH))
+    dy[:dof] = np.linalg.solve(lc[:dof, :dof], p[:dof, :dof] @ h.T)  # Pxy = lc[:, :dof] dy
     b = rng.normal(scale=1e-3, size=(N_CH, N_CH))
     syy = h @ p[:dof, :dof] @ h.T + b @ b.T * 1e-2
-    pxy = p[:nx, :dof] @ h.T
+    pxy = lc[:nx, :dof] @ dy[:dof]
     x_ref, p_ref, nis_ref = _reference(x, p, nx, sigma, pxy, syy, nu)
     s = syy + np.diag(sigma**2)
     z = np.zeros(N_CH)
     ok, nis, ss, n_used, _ = ukf_nominal(
-        x, p, nx, nu.copy(), sigma**2, np.ones(N_CH, bool), 1e9, 1e9, np.zeros(N_CH), syy,
-        np.vstack([pxy, np.zeros((NX_MAX - nx, N_CH))]), np.zeros(N_CH, np.int64),
-        np.zeros((N_CH, N_CH)), np.zeros(N_CH), np.zeros(N_CH), np.zeros((NX_MAX, N_CH)), z,
+        x, p, nx, dof, lc, nu.copy(), sigma**2, np.ones(N_CH, bool), 1e9, 1e9, np.zeros(N_CH), syy, dy,
+        np.zeros(N_CH, np.int64), np.zeros((N_CH, N_CH)), np.zeros(N_CH), np.zeros(N_CH),
+        np.zeros((NX_MAX, N_CH)), z, np.zeros((NX_MAX, 6)),
     )  # fmt: skip
     assert ok and n_used == N_CH
     np.testing.assert_allclose(x[:nx], x_ref, rtol=1e-9, atol=1e-12)

@@ -359,7 +359,9 @@ def _sqrt_permuted(p, dof, nx, lc, pt, lt):
 
 
 @njit(cache=True)
-def ukf_moments(x, dof, na, nx, spread, wm0, wc0, wi, lc, off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy):
+def ukf_moments(
+    x, dof, na, nx, spread, wm0, wc0, wi, factored, lc, off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy
+):
     """UKF: predicted readings and covariances from scaled sigma points (Van der Merwe).
 
     Fills the same outputs as :func:`ekf_moments` (the patent's step IV without R).  The
@@ -419,7 +421,13 @@ def ukf_moments(x, dof, na, nx, spread, wm0, wc0, wi, lc, off, h0, hx, hy, ys, h
                 s += wi * ys[k, a] * ys[k, b]
             syy[a, b] = s
             syy[b, a] = s
-    # cross-covariance: the centre and the velocity columns' points add nothing
+    # cross-covariance: the centre and the velocity columns' points add nothing.  Factored:
+    # Pxy = lc[:, :nm] pxy[:nm] (pxy's first nm rows; :func:`kf_nominal.ukf_nominal`)
+    if factored:
+        for j in range(nm):
+            for c in range(n_ch):
+                pxy[j, c] = wi * spread * (ys[2 * j, c] - ys[2 * j + 1, c])
+        return
     for r in range(nx):
         for c in range(n_ch):
             s = 0.0
@@ -1044,10 +1052,48 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     wsk,
                 )
                 ukf_moments(
-                    x, dof, 0, nx, spread, wm0, wc0, wi, lc, m_off, h0, hx, hy, ys, hxs, hys, yhat, syy, pxy
+                    x,
+                    dof,
+                    0,
+                    nx,
+                    spread,
+                    wm0,
+                    wc0,
+                    wi,
+                    True,
+                    lc,
+                    m_off,
+                    h0,
+                    hx,
+                    hy,
+                    ys,
+                    hxs,
+                    hys,
+                    yhat,
+                    syy,
+                    pxy,
                 )
                 fast, nis_fast, res_ss, nu, repair = ukf_nominal(
-                    x, p, nx, v, var, avail, gate, ogate, yhat, syy, pxy, idx, lsu, dinv, white, kg, zbuf
+                    x,
+                    p,
+                    nx,
+                    dof,
+                    lc,
+                    v,
+                    var,
+                    avail,
+                    gate,
+                    ogate,
+                    yhat,
+                    syy,
+                    pxy,
+                    idx,
+                    lsu,
+                    dinv,
+                    white,
+                    kg,
+                    zbuf,
+                    q3,
                 )
             else:
                 pose3[0] = x[0]
@@ -1198,6 +1244,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                             wm0,
                             wc0,
                             wi,
+                            False,
                             lc,
                             m_off,
                             h0,

@@ -155,11 +155,18 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
 
 
 @njit(cache=True, error_model="numpy")
-def ukf_nominal(x, p, nx, v, var, avail, gate, ogate, yhat, syy, pxy, idx, lsu, dinv, white, kg, z):
-    """UKF update with all available channels from the sigma points' ``yhat``, ``syy``, ``pxy``.
+def ukf_nominal(
+    x, p, nx, nm, lc, v, var, avail, gate, ogate, yhat, syy, dy, idx, lsu, dinv, white, kg, z, q3
+):
+    """UKF update with all available channels from the sigma points' ``yhat``, ``syy`` and
+    the cross-covariance in factored form ``Pxy = lc[:, :nm] dy[:nm]``.
 
-    Accepted as :func:`ekf_nominal`. Returns (accepted, NIS, sum of squared posterior
-    residuals r = R S^-1 nu, channels, False); the work arrays are overwritten.
+    The sigma points that move the readings are those of the first ``nm`` columns of the
+    square root ``lc``, so Pxy has rank nm: with E = L^-1 dy^T (L = chol S) the update is
+    ``x += lc_m (E^T L^-1 nu)`` and ``P -= lc_m (E^T E) lc_m^T``, nm columns of solves
+    instead of nx.  Accepted as :func:`ekf_nominal`.  Returns (accepted, NIS, sum of
+    squared posterior residuals r = R S^-1 nu, channels, False); the work arrays are
+    overwritten (``q3`` (nx, 6) scratch).
     """
     n_ch = v.shape[0]
     nu = 0
@@ -201,22 +208,47 @@ def ukf_nominal(x, p, nx, v, var, avail, gate, ogate, yhat, syy, pxy, idx, lsu, 
         nis += q * q
     if zfail or not nis <= gate * nu:
         return False, nis, 0.0, nu, False
-    # W = L^-1 Pxy^T (rows of kg hold W^T): x += W^T white, P -= W^T W
-    for r in range(nx):
+    # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white, G = E^T E (in q3[:nm, 3:])
+    g0 = g1 = g2 = 0.0
+    for j in range(nm):
         s = 0.0
         for a in range(nu):
-            q = pxy[r, idx[a]]
+            q = dy[j, idx[a]]
             for k in range(a):
-                q -= lsu[a, k] * kg[r, k]
+                q -= lsu[a, k] * kg[j, k]
             q *= dinv[a]
-            kg[r, a] = q
+            kg[j, a] = q
             s += q * white[a]
-        x[r] += s
+        if j == 0:
+            g0 = s
+        elif j == 1:
+            g1 = s
+        else:
+            g2 = s
+    for j in range(nm):
+        for l_ in range(j + 1):
+            s = 0.0
+            for a in range(nu):
+                s += kg[j, a] * kg[l_, a]
+            q3[j, 3 + l_] = s
+            q3[l_, 3 + j] = s
+    # x += lc_m g; T = lc_m G (q3[:, :nm]); P -= T lc_m^T
+    for r in range(nx):
+        b0 = lc[r, 0]
+        b1 = lc[r, 1] if nm > 1 else 0.0
+        b2 = lc[r, 2] if nm > 2 else 0.0
+        x[r] += b0 * g0 + b1 * g1 + b2 * g2
+        for j in range(nm):
+            q3[r, j] = (
+                b0 * q3[0, 3 + j]
+                + (b1 * q3[1, 3 + j] if nm > 1 else 0.0)
+                + (b2 * q3[2, 3 + j] if nm > 2 else 0.0)
+            )
     for r in range(nx):
         for c in range(r + 1):
             s = 0.0
-            for a in range(nu):
-                s += kg[r, a] * kg[c, a]
+            for j in range(nm):
+                s += q3[r, j] * lc[c, j]
             p[r, c] -= s
             if c != r:
                 p[c, r] = p[r, c]
