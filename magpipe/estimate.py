@@ -234,10 +234,14 @@ def model_fingerprint(model):
     import hashlib
     import json
 
-    doc = model.to_dict()
-    for key in ("fit", "noise_v"):  # statistics, not the field: a new noise is the same model
-        doc.pop(key, None)
-    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    cached = model.__dict__.get("_fingerprint")  # models are frozen: hash once
+    if cached is None:
+        doc = model.to_dict()
+        for key in ("fit", "noise_v"):  # statistics, not the field: a new noise is the same model
+            doc.pop(key, None)
+        cached = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+        object.__setattr__(model, "_fingerprint", cached)
+    return cached
 
 
 def _log_gap(log, model, gap_mm):

@@ -128,7 +128,15 @@ class FieldModel:
         return self.layout.pitch_mm
 
     def arrays(self):
-        """Return the model as :class:`ModelArrays` for the kernels."""
+        """Return the model as :class:`ModelArrays` for the kernels (built once per model:
+        the model is frozen, and the kernels only read them)."""
+        cached = self.__dict__.get("_arrays")
+        if cached is None:
+            cached = self._build_arrays()
+            object.__setattr__(self, "_arrays", cached)
+        return cached
+
+    def _build_arrays(self):
         lay = self.layout
         n_s = len(lay.sensors)
         if self.residual_map is None:
