@@ -345,7 +345,32 @@ def ukf_sigma_poses(x, p, dof, nx, spread, theta_fixed, permute, lc, pt, lt, sp)
 
 @njit(cache=True)
 def _sqrt_permuted(p, dof, nx, lc, pt, lt):
-    """Lower Cholesky factor of p in the order of :func:`_perm`, rows in the state's order."""
+    """Lower Cholesky factor of p in the order of :func:`_perm`, rows in the state's order.
+
+    Factored in place of the permutation (``lc[perm(i), j]`` is row i of the factor); where
+    p is not positive definite, through :func:`repair_cov` on a permuted copy.
+    """
+    ok = True
+    for i in range(nx):
+        pi = _perm(i, dof)
+        for j in range(i + 1):
+            pj = _perm(j, dof)
+            s = 0.5 * (p[pi, pj] + p[pj, pi])
+            for k in range(j):
+                s -= lc[pi, k] * lc[pj, k]
+            if i == j:
+                if not (s > 0.0) or not np.isfinite(s):
+                    ok = False
+                    break
+                lc[pi, i] = np.sqrt(s)
+            else:
+                lc[pi, j] = s / lc[pj, j]
+        if not ok:
+            break
+        for j in range(i + 1, nx):
+            lc[pi, j] = 0.0
+    if ok:
+        return
     for i in range(nx):
         for j in range(nx):
             pt[i, j] = p[_perm(i, dof), _perm(j, dof)]
