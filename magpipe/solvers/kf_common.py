@@ -28,7 +28,7 @@ from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
 from .borrow import borrow, borrow_model
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
-from .kf_nominal import ekf_nominal, ukf_nominal
+from .kf_nominal import ekf_nominal, forward_rows, ukf_nominal
 
 __all__ = [
     "CARRY_SIZE",
@@ -711,16 +711,7 @@ def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, whit
     With L = chol S and W = L^-1 Pxy^T (rows of ``kg`` hold W^T): K nu = W^T L^-1 nu and
     K S K^T = W^T W, so the UKF needs forward substitutions only.
     """
-    for r in range(nx):
-        s = 0.0
-        for a in range(nu):
-            q = pxy[r, idx[a]]
-            for k in range(a):
-                q -= lsu[a, k] * kg[r, k]
-            q *= dinv[a]
-            kg[r, a] = q
-            s += q * white[a]
-        dx[r] = s
+    forward_rows(pxy, nx, nu, idx, lsu, dinv, white, kg, dx)
     if mode == MODE_UKF:
         for r in range(nx):  # P - W^T W
             for c in range(r + 1):

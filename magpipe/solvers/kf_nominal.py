@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["ekf_nominal", "ukf_nominal"]
+__all__ = ["ekf_nominal", "forward_rows", "ukf_nominal"]
 
 
 @njit(cache=True)
@@ -154,6 +154,26 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
     return True, nis, ss, nu, not _cov_ok(p, nx)
 
 
+@njit(cache=True)
+def forward_rows(src, n_rows, nu, idx, lsu, dinv, white, kg, out):
+    """Rows r < n_rows of W^T = (L^-1 src[:, idx]^T)^T into ``kg`` and ``out[r] = W^T_r white``.
+
+    ``L`` is the lower factor ``lsu`` (``dinv`` its reciprocal diagonal) of the innovation
+    covariance over the channels ``idx[:nu]``, ``white = L^-1 nu``: then ``out`` is
+    ``src S^-1 nu`` and ``kg kg^T`` is ``src S^-1 src^T``.
+    """
+    for r in range(n_rows):
+        s = 0.0
+        for a in range(nu):
+            q = src[r, idx[a]]
+            for k in range(a):
+                q -= lsu[a, k] * kg[r, k]
+            q *= dinv[a]
+            kg[r, a] = q
+            s += q * white[a]
+        out[r] = s
+
+
 @njit(cache=True, error_model="numpy")
 def ukf_nominal(
     x, p, nx, nm, lc, v, var, avail, gate, ogate, yhat, syy, dy, idx, lsu, dinv, white, kg, z, q3
@@ -208,23 +228,11 @@ def ukf_nominal(
         nis += q * q
     if zfail or not nis <= gate * nu:
         return False, nis, 0.0, nu, False
-    # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white, G = E^T E (in q3[:nm, 3:])
-    g0 = g1 = g2 = 0.0
-    for j in range(nm):
-        s = 0.0
-        for a in range(nu):
-            q = dy[j, idx[a]]
-            for k in range(a):
-                q -= lsu[a, k] * kg[j, k]
-            q *= dinv[a]
-            kg[j, a] = q
-            s += q * white[a]
-        if j == 0:
-            g0 = s
-        elif j == 1:
-            g1 = s
-        else:
-            g2 = s
+    # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white (in z), G = E^T E (in q3[:nm, 3:])
+    forward_rows(dy, nm, nu, idx, lsu, dinv, white, kg, z)
+    g0 = z[0]
+    g1 = z[1] if nm > 1 else 0.0
+    g2 = z[2] if nm > 2 else 0.0
     for j in range(nm):
         for l_ in range(j + 1):
             s = 0.0
