@@ -238,19 +238,11 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
     )
 
 
-@njit(cache=True)
-def scratch():
-    """Work arrays of the Gauss-Newton and GLSDC loops: step, trial, g, g1 (3,), a, a1 (3, 3).
-
-    A per-sample loop allocates them once and passes them down: a view into a bigger work
-    array would cost a reference count (an atomic add and subtract) at every call.
-    """
-    return np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3))
-
-
 @njit(cache=True, inline="always")
 def ws_scratch(ws):
-    """:func:`scratch` as views into planes 9-11 of a model work array (for cold paths)."""
+    """The Gauss-Newton and GLSDC loops' work arrays step, trial, g, g1 (3,), a, a1 (3, 3), as
+    views into planes 9-11 of a model work array (for cold paths; the per-sample loop takes
+    borrowed arrays of its own, :func:`magpipe.solvers.lstrack.ls_work`)."""
     return ws[9, 0], ws[9, 1], ws[9, 2], ws[9, 3], ws[10], ws[11]
 
 
@@ -322,7 +314,7 @@ def gauss_newton_core(
     is taken on the linearized model: the readings there are ``h + J step``, which differ
     from the model's by less than the step's own error, so no evaluation is spent on
     checking it (a warm-started tracker's usual sample: one model evaluation).  ``step`` ..
-    ``a1`` are work arrays (:func:`scratch`).
+    ``a1`` are work arrays (:func:`ws_scratch`).
     """
     lam = 0.0
     if not have_h:

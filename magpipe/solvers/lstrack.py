@@ -97,7 +97,7 @@ def glsdc_refine(
     remaining iterations are those of the linearized model, in closed form
     (:func:`glsdc_linear_iterations`), without evaluating the model at each (the count can
     differ by one where J's fall is at ``tol_j``; tests/test_estimate.py bounds the effect).
-    ``step`` .. ``a1`` are work arrays (:func:`magpipe.solvers.common.scratch`).
+    ``step`` .. ``a1`` are work arrays (:func:`ls_work`, :func:`magpipe.solvers.common.ws_scratch`).
     """
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)
@@ -144,7 +144,7 @@ def _refine(
     mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, step, trial, g, g1, a, a1
 ):
     """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; work arrays
-    ``step`` .. ``a1`` from :func:`magpipe.solvers.common.scratch`."""
+    ``step`` .. ``a1`` from :func:`ls_work` or :func:`magpipe.solvers.common.ws_scratch`."""
     if mode == MODE_GN:
         return gauss_newton_core(
             v,
