@@ -28,7 +28,7 @@ from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
 from .borrow import borrow, borrow_model
 from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
-from .kf_nominal import ekf_nominal, forward_rows, ukf_nominal
+from .kf_nominal import ekf_nominal, forward_rows, sym_downdate, ukf_nominal, ukf_residual_ss
 
 __all__ = [
     "CARRY_SIZE",
@@ -677,24 +677,16 @@ def _posterior(x, dof, na, st, m, mx, my, v, inv_var, use, pose3, jac, hx, hy, j
 
 
 @njit(cache=True)
-def _linear_posterior_ss(mode, v, h0, hmat, dx, nm, nu, idx, inv_var, lsu, white, z):
+def _linear_posterior_ss(mode, v, h0, hmat, dx, nm, nu, idx, var, lsu, dinv, white, z):
     """Sum of squared posterior residuals of a local update, linearized about the prediction.
 
     EKF: r = v - h(x-) - H dx with its Jacobian.  UKF (no Jacobian at the centre): the linear
-    Gaussian identity r = R S^-1 nu, with S^-1 nu = L^-T (L^-1 nu) from the innovation's factor.
-    ``z`` (C,) is overwritten.
+    Gaussian identity r = R S^-1 nu (:func:`kf_nominal.ukf_residual_ss`).  ``z`` (C,) is
+    overwritten.
     """
-    ss = 0.0
     if mode == MODE_UKF:
-        for a in range(nu - 1, -1, -1):  # back substitution: L^T z = white
-            q = white[a]
-            for k in range(a + 1, nu):
-                q -= lsu[k, a] * z[k]
-            z[a] = q / lsu[a, a]
-        for a in range(nu):
-            r_ = z[a] / inv_var[idx[a]]
-            ss += r_ * r_
-        return ss
+        return ukf_residual_ss(white, nu, idx, lsu, dinv, var, z)
+    ss = 0.0
     for a in range(nu):
         ca = idx[a]
         r_ = v[ca] - h0[ca]
@@ -713,14 +705,7 @@ def _apply_gain(mode, x, p, nx, nm, nu, idx, pxy, hmat, inv_var, lsu, dinv, whit
     """
     forward_rows(pxy, nx, nu, idx, lsu, dinv, white, kg, dx)
     if mode == MODE_UKF:
-        for r in range(nx):  # P - W^T W
-            for c in range(r + 1):
-                s = 0.0
-                for a in range(nu):
-                    s += kg[r, a] * kg[c, a]
-                p[r, c] -= s
-                if c != r:
-                    p[c, r] = p[r, c]
+        sym_downdate(p, nx, kg, 0, kg, 0, nu)  # P - W^T W
     else:  # (I - K H) P (I - K H)^T + K R K^T, K^T = L^-T W
         for r in range(nx):
             for a in range(nu - 1, -1, -1):
@@ -1020,6 +1005,8 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             pose_out[1] = x[1]
             pose_out[2] = x[2] if dof == 3 else th_fix
             outside_weights(pose_out, lock, st, m, inv_var_in, inv_var, h_out, j_out, o_out, ws_out)
+            for c in range(n_ch):
+                var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
         if n_use < min_ch:  # too few readings: propagate only
             flags |= C.F_PREDICTED
             if lock:
@@ -1041,9 +1028,6 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
         nis_fast = np.inf
         if fix == 0 and na == 0:
             # the nominal update (all channels, one pass) in its own code: nearly every sample
-            if has_out_noise:
-                for c in range(n_ch):
-                    var[c] = 1.0 / inv_var[c] if inv_var[c] > 0.0 else np.inf
             if mode == MODE_UKF:
                 ukf_sigma_poses(x, p, dof, nx, spread, th_fix, permute, lc, pt, lt, sp)
                 predict_points(
@@ -1373,7 +1357,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                         flags |= C.F_REJECTED
                 if res_ss < 0.0:
                     res_ss = _linear_posterior_ss(
-                        mode, v, h0, hmat, dx, nm, nu, idx, inv_var, lsu, white, zbuf
+                        mode, v, h0, hmat, dx, nm, nu, idx, var, lsu, dinv, white, zbuf
                     )
                 o[C.O_RES] = np.sqrt(res_ss / nu)
             else:

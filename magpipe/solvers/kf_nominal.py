@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["ekf_nominal", "forward_rows", "ukf_nominal"]
+__all__ = ["ekf_nominal", "forward_rows", "sym_downdate", "ukf_nominal", "ukf_residual_ss"]
 
 
 @njit(cache=True)
@@ -139,11 +139,7 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
         q3[r, 1] = b0 * e01 + b1 * e11 + b2 * e12
         q3[r, 2] = b0 * e02 + b1 * e12 + b2 * e22
         x[r] += b0 * y0 + b1 * y1 + b2 * y2
-    for r in range(nx):
-        for c in range(r + 1):
-            s = p[r, c] - (q3[r, 0] * q3[c, 3] + q3[r, 1] * q3[c, 4] + q3[r, 2] * q3[c, 5])
-            p[r, c] = s
-            p[c, r] = s
+    sym_downdate(p, nx, q3, 0, q3, 3, 3)
     ss = 0.0
     for c in range(n_ch):
         if avail[c]:
@@ -152,6 +148,36 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
                 r -= jac[c, 2] * d2
             ss += r * r
     return True, nis, ss, nu, not _cov_ok(p, nx)
+
+
+@njit(cache=True)
+def sym_downdate(p, n, a, a0, b, b0, k):
+    """``p[:n, :n] -= A B^T`` for A = a[:, a0:a0+k], B = b[:, b0:b0+k] whose product is
+    symmetric: the lower triangle computed, mirrored into the upper."""
+    for r in range(n):
+        for c in range(r + 1):
+            s = 0.0
+            for j in range(k):
+                s += a[r, a0 + j] * b[c, b0 + j]
+            p[r, c] -= s
+            if c != r:
+                p[c, r] = p[r, c]
+
+
+@njit(cache=True)
+def ukf_residual_ss(white, nu, idx, lsu, dinv, var, z):
+    """Sum of squared posterior residuals r = R S^-1 nu of a UKF update, from the innovation's
+    factor: S^-1 nu = L^-T white (back substitution into ``z``, overwritten)."""
+    ss = 0.0
+    for a in range(nu - 1, -1, -1):
+        q = white[a]
+        for k in range(a + 1, nu):
+            q -= lsu[k, a] * z[k]
+        q *= dinv[a]
+        z[a] = q
+        r_ = q * var[idx[a]]
+        ss += r_ * r_
+    return ss
 
 
 @njit(cache=True)
@@ -252,21 +278,5 @@ def ukf_nominal(
                 + (b1 * q3[1, 3 + j] if nm > 1 else 0.0)
                 + (b2 * q3[2, 3 + j] if nm > 2 else 0.0)
             )
-    for r in range(nx):
-        for c in range(r + 1):
-            s = 0.0
-            for j in range(nm):
-                s += q3[r, j] * lc[c, j]
-            p[r, c] -= s
-            if c != r:
-                p[c, r] = p[r, c]
-    ss = 0.0
-    for a in range(nu - 1, -1, -1):  # z = L^-T white = S^-1 nu; r = R z
-        q = white[a]
-        for k in range(a + 1, nu):
-            q -= lsu[k, a] * z[k]
-        q *= dinv[a]
-        z[a] = q
-        r_ = q * var[idx[a]]
-        ss += r_ * r_
-    return True, nis, ss, nu, False
+    sym_downdate(p, nx, q3, 0, lc, 0, nm)
+    return True, nis, ukf_residual_ss(white, nu, idx, lsu, dinv, var, z), nu, False
