@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit
 
 from ..errors import InputError
+from ..field.fixed_heading import heading_work, predict_points_heading
 from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
 from .borrow import borrow, borrow_model
@@ -840,6 +841,8 @@ def kf_work(n_ch, n_s, hmax):
         np.zeros((NX_MAX, max(n_ch, 3))),  # kg
         np.zeros(NX_MAX),  # x
         np.zeros((NX_MAX, NX_MAX)),  # p
+        heading_work(n_ch, hmax),  # hw
+        np.zeros(0),  # no hw: the general kernel
     )
 
 
@@ -927,6 +930,11 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     hxs = borrow(work[15])
     hys = borrow(work[16])
     h_row = borrow(work[17])
+    # a 2-DOF run holds theta: the UKF's readings through the per-heading matrices
+    hw = borrow(work[29]) if dof == 2 else borrow(work[30])
+    if hw.shape[0] > 0:
+        hw[0] = 0.0  # built for this call's model
+        hw[2] = 0.0
     # the model's arrays, out of their tuples once (passing a tuple to a call, or taking an
     # array out of one, costs a reference count per array: per sample, half the UKF's time)
     # borrowed (see borrow.py): the caller holds m, mx, my, readings, out and work
@@ -1030,7 +1038,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             # the nominal update (all channels, one pass) in its own code: nearly every sample
             if mode == MODE_UKF:
                 ukf_sigma_poses(x, p, dof, nx, spread, th_fix, permute, lc, pt, lt, sp)
-                predict_points(
+                predict_points_heading(
                     sp,
                     2 * dof + 1,
                     m_sxy,
@@ -1050,6 +1058,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     h_row,
                     outside,
                     wsk,
+                    hw,
                 )
                 ukf_moments(
                     x,
@@ -1171,7 +1180,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                         ukf_sigma_poses(x, p, dof, nx, spread, th_fix, permute, lc, pt, lt, sp)
                         n_pts = 2 * dof + 1
                         if na == 0:
-                            predict_points(
+                            predict_points_heading(
                                 sp,
                                 n_pts,
                                 m_sxy,
@@ -1191,6 +1200,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                                 h_row,
                                 outside,
                                 wsk,
+                                hw,
                             )
                         else:
                             predict_points(
