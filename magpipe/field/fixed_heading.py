@@ -141,55 +141,10 @@ def _build(th, sensor_xy, terms, coef, ch_sensor, ch_axis, k, hmax, gain, hw):
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)
-def predict_points_heading(
-    poses,
-    n_pts,
-    sensor_xy,
-    terms,
-    coef,
-    offset,
-    ch_sensor,
-    ch_axis,
-    k,
-    hmax,
-    map_coef,
-    map_origin,
-    map_step,
-    map_shape,
-    gain,
-    h_out,
-    h_row,
-    outside,
-    ws,
-    hw,
+def _points_heading(
+    poses, n_pts, sensor_xy, terms, coef, offset, ch_sensor, ch_axis, k, hmax, gain, h_out, outside, ws, hw
 ):
-    """:func:`magpipe.field.kernels.predict_points`, through the per-heading matrices when
-    ``hw`` is a :func:`heading_work` array and the model is dense without a residual map;
-    with an empty ``hw`` (poses of many headings: a 3-DOF run) or another model, the
-    general kernel."""
-    if hw.shape[0] == 0 or terms[0, 0] >= 0 or map_coef.shape[2] > 0:
-        predict_points(
-            poses,
-            n_pts,
-            sensor_xy,
-            terms,
-            coef,
-            offset,
-            ch_sensor,
-            ch_axis,
-            k,
-            hmax,
-            map_coef,
-            map_origin,
-            map_step,
-            map_shape,
-            gain,
-            h_out,
-            h_row,
-            outside,
-            ws,
-        )
-        return
+    """The readings at ``poses[:n_pts]`` through the per-heading matrices in ``hw``."""
     nl = terms[0, 1]
     nlp = terms[0, 2]
     n_ch = ch_sensor.shape[0]
@@ -243,3 +198,72 @@ def predict_points_heading(
                 for a in range(nlpu):
                     acc += hw[gx + a] * hw[base + a]
                 h_out[i, ci] = acc
+
+
+@njit(cache=True, error_model="numpy", fastmath=True, inline="always")
+def predict_points_heading(
+    poses,
+    n_pts,
+    sensor_xy,
+    terms,
+    coef,
+    offset,
+    ch_sensor,
+    ch_axis,
+    k,
+    hmax,
+    map_coef,
+    map_origin,
+    map_step,
+    map_shape,
+    gain,
+    h_out,
+    h_row,
+    outside,
+    ws,
+    hw,
+):
+    """:func:`magpipe.field.kernels.predict_points`, through the per-heading matrices when
+    ``hw`` is a :func:`heading_work` array and the model is dense without a residual map;
+    with an empty ``hw`` (poses of many headings: a 3-DOF run) or another model, the
+    general kernel.  Inlined into its caller: only the choice, not a call more per call."""
+    if hw.shape[0] == 0 or terms[0, 0] >= 0 or map_coef.shape[2] > 0:
+        predict_points(
+            poses,
+            n_pts,
+            sensor_xy,
+            terms,
+            coef,
+            offset,
+            ch_sensor,
+            ch_axis,
+            k,
+            hmax,
+            map_coef,
+            map_origin,
+            map_step,
+            map_shape,
+            gain,
+            h_out,
+            h_row,
+            outside,
+            ws,
+        )
+    else:
+        _points_heading(
+            poses,
+            n_pts,
+            sensor_xy,
+            terms,
+            coef,
+            offset,
+            ch_sensor,
+            ch_axis,
+            k,
+            hmax,
+            gain,
+            h_out,
+            outside,
+            ws,
+            hw,
+        )
