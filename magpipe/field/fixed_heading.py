@@ -13,8 +13,8 @@ offset from the platen's origin.  Built once per heading, the matrices leave a p
 harmonic recursions and one pass over them: no per-sensor trigonometry and no channel
 mixing.  Points that share Y (a UKF's points along X) share ``u = M g_Y`` too.
 
-The numbers depend on the pose and heading alone (not on which poses came before), like
-the general kernel's, to within rounding of the general kernel's (tested).
+The numbers depend on the pose and heading alone, not on which poses came before, and agree
+with the general kernel's to rounding (both tested).
 """
 
 from __future__ import annotations
