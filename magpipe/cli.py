@@ -166,7 +166,25 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
     show_default=True,
     help="Sensor position errors on the platen, mm (1 sigma).",
 )
+@click.option(
+    "--axis-error-deg", default=0.0, show_default=True, help="Each channel's own in-plane axis error, deg."
+)
+@click.option(
+    "--tilt-deg", default=0.0, show_default=True, help="Each channel's out-of-plane axis tilt, deg."
+)
+@click.option(
+    "--uniform-errors",
+    is_flag=True,
+    help="Sensor errors are tolerances: drawn uniformly within +-value, not as 1-sigma normals.",
+)
 @click.option("--pitches", default=12, show_default=True, help="Halbach: array size in pitches.")
+@click.option(
+    "--pattern",
+    type=click.Choice(["superposed", "crossed"]),
+    default="superposed",
+    show_default=True,
+    help="Halbach: Kawato-Kim's superposed matrix or Trumper's crossed (product) matrix.",
+)
 @click.option(
     "--gap-mm",
     default=None,
@@ -207,7 +225,11 @@ def simulate(
     gain_error,
     misalign_deg,
     sensor_pos_error_mm,
+    axis_error_deg,
+    tilt_deg,
+    uniform_errors,
     pitches,
+    pattern,
     gap_mm,
     remanence_spread,
     direction_error_deg,
@@ -232,6 +254,9 @@ def simulate(
         gain=gain_error,
         misalign_rad=math.radians(misalign_deg),
         position_mm=sensor_pos_error_mm,
+        axis_rad=math.radians(axis_error_deg),
+        tilt_rad=math.radians(tilt_deg),
+        uniform=uniform_errors,
     )
     halbach = None
     if field_kind == "halbach":
@@ -246,6 +271,7 @@ def simulate(
             direction_error_deg=direction_error_deg,
             position_error_mm=magnet_pos_error_mm,
             seed=magnet_seed,
+            pattern=pattern,
         )
     res = run(
         lay,

@@ -19,7 +19,7 @@ from .io.log import LogWriter
 from .layout import load_layout
 from .trajectories import read_trajectory_file, trajectory_poses
 
-__all__ = ["Imperfections", "SimResult", "simulate", "default_truth_model", "FIELDS"]
+__all__ = ["Imperfections", "realistic_head", "SimResult", "simulate", "default_truth_model", "FIELDS"]
 
 FIELDS = ("fourier", "halbach")
 
@@ -33,6 +33,13 @@ class Imperfections:
     gain : relative gain error of each channel
     misalign_rad : in-plane rotation of each sensor's axes
     position_mm : error of each sensor's position on the platen (x and y)
+    axis_rad : in-plane error of each channel's own axis (on top of its sensor's rotation)
+    tilt_rad : out-of-plane tilt of each channel's axis: an in-plane axis leans towards z,
+        a z axis towards its sensor's x axis turned by the channel's in-plane error
+    uniform : draw each imperfection uniformly within +-spread (a tolerance: "+-20 mV
+        offsets, +-2 % gains") instead of as a normal of that sigma
+
+    :func:`realistic_head` gives a head built to ordinary tolerances.
     """
 
     noise_v: float = 1e-3
@@ -40,6 +47,18 @@ class Imperfections:
     gain: float = 0.0
     misalign_rad: float = 0.0
     position_mm: float = 0.0
+    axis_rad: float = 0.0
+    tilt_rad: float = 0.0
+    uniform: bool = False
+
+
+def realistic_head(noise_v=1e-3):
+    """A head to ordinary tolerances: +-20 mV offsets, +-2 % gains, +-0.1 mm positions,
+    channel axes up to 1 deg off in and out of plane (uniform draws)."""
+    one = np.deg2rad(1.0)
+    return Imperfections(
+        noise_v=noise_v, offset_v=0.02, gain=0.02, position_mm=0.1, axis_rad=one, tilt_rad=one, uniform=True
+    )
 
 
 @dataclass
@@ -119,12 +138,21 @@ class _HalbachSource:
 def _draw(rng, layout, imp):
     """Draw the run's imperfections once; returns a dict of arrays."""
     n_s, n_c = len(layout.sensors), len(layout.channels)
-    return {
-        "position_mm": rng.standard_normal((n_s, 2)) * imp.position_mm,
-        "misalign_rad": rng.standard_normal(n_s) * imp.misalign_rad,
-        "gain": 1.0 + rng.standard_normal(n_c) * imp.gain,
-        "offset_v": rng.standard_normal(n_c) * imp.offset_v,
+
+    def draw(shape):
+        return rng.uniform(-1.0, 1.0, shape) if imp.uniform else rng.standard_normal(shape)
+
+    # the first four in this order whatever else is drawn: old seeds give the same heads
+    drawn = {
+        "position_mm": draw((n_s, 2)) * imp.position_mm,
+        "misalign_rad": draw(n_s) * imp.misalign_rad,
+        "gain": 1.0 + draw(n_c) * imp.gain,
+        "offset_v": draw(n_c) * imp.offset_v,
     }
+    if imp.axis_rad or imp.tilt_rad:
+        drawn["axis_rad"] = draw(n_c) * imp.axis_rad
+        drawn["tilt_rad"] = draw(n_c) * imp.tilt_rad
+    return drawn
 
 
 def _readings(source, layout, poses, drawn):
@@ -138,15 +166,16 @@ def _readings(source, layout, poses, drawn):
         px = poses[:, 0] + c0 * dx - s0 * dy
         py = poses[:, 1] + s0 * dx + c0 * dy
         f = source.world_field_v(si, px, py)
-        th = poses[:, 2] + drawn["misalign_rad"][si]
-        c, sn = np.cos(th), np.sin(th)
         for a in s.axes:
-            if a == "x":
-                out[:, col] = c * f[:, 0] + sn * f[:, 1]
-            elif a == "y":
-                out[:, col] = -sn * f[:, 0] + c * f[:, 1]
+            # the channel's axis in the world: in-plane angle phi, tilt tau out of the plane
+            phi = poses[:, 2] + drawn["misalign_rad"][si] + {"x": 0.0, "y": np.pi / 2, "z": 0.0}[a]
+            phi = phi + drawn["axis_rad"][col] if "axis_rad" in drawn else phi
+            tau = drawn["tilt_rad"][col] if "tilt_rad" in drawn else 0.0
+            inplane = np.cos(phi) * f[:, 0] + np.sin(phi) * f[:, 1]
+            if a == "z":
+                out[:, col] = np.cos(tau) * f[:, 2] + np.sin(tau) * inplane
             else:
-                out[:, col] = f[:, 2]
+                out[:, col] = np.cos(tau) * inplane + np.sin(tau) * f[:, 2]
             col += 1
     return out * drawn["gain"] + drawn["offset_v"]
 
