@@ -8,6 +8,9 @@ click's own (exit 2).  Heavy modules are imported inside the commands.
 
 from __future__ import annotations
 
+import math
+import os
+import sys
 import traceback
 
 import click
@@ -18,10 +21,70 @@ from .errors import MagpipeError
 HARMONICS_HELP = "comma-separated harmonics, e.g. 1,5, or 'auto' (chosen by held-out residual)"
 
 
+class Real(click.FloatRange):
+    """A finite float in a range (``nonzero``: not 0): anything else is a usage error (exit 2)."""
+
+    name = "number"
+
+    def __init__(self, min=None, max=None, min_open=False, max_open=False, nonzero=False):
+        super().__init__(min, max, min_open=min_open, max_open=max_open)
+        self.nonzero = nonzero
+
+    def convert(self, value, param, ctx):
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        if self.nonzero and rv == 0:
+            self.fail(f"{value!r} must not be 0.", param, ctx)
+        return rv
+
+
+POSITIVE = Real(0, min_open=True)  # > 0
+NONNEG = Real(0)  # >= 0
+FINITE = Real()
+SEED = click.IntRange(0, 2**63 - 1)
+
+
+def _set_verbose(ctx, param, value):
+    if value:
+        ctx.meta["magpipe.verbose"] = True
+
+
+class _Command(click.Command):
+    """A subcommand that also takes ``-v`` (tracebacks), so it may follow the command name."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.params.append(
+            click.Option(
+                ["-v", "--verbose"],
+                is_flag=True,
+                expose_value=False,
+                is_eager=True,
+                callback=_set_verbose,
+                help="Show tracebacks of errors.",
+            )
+        )
+
+
+def _quiet_broken_pipe():
+    """The reader of stdout went away: end quietly, as Unix tools do (exit 141 = 128 + SIGPIPE)."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # nothing more to flush at exit
+    except (OSError, ValueError, AttributeError):
+        pass
+    raise click.exceptions.Exit(141)
+
+
 class _Group(click.Group):
+    command_class = _Command
+
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
+        except BrokenPipeError:
+            _quiet_broken_pipe()
         except MagpipeError as exc:
             if ctx.meta.get("magpipe.verbose"):
                 traceback.print_exc()
@@ -104,13 +167,15 @@ def _terminate(signum, frame):
     "--scale",
     default=1.0,
     show_default=True,
-    type=float,
+    type=Real(nonzero=True),
     help="Multiply readings by this to get volts (0.001 for mV).",
 )
 def ingest(raw, layout, output, maps, time_col, time_unit, scale):
     """Convert a raw CSV, Parquet or MCAP Hall log (or - for stdin) into a magpipe log."""
+    from .atomic import check_outputs
     from .ingest import ingest as run
 
+    check_outputs({output: ".parquet"})
     res = run(
         raw, layout, output, mapping=_mapping(maps), time_col=time_col, time_unit=time_unit, scale=scale
     )
@@ -126,12 +191,13 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
     help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet "
     "of t_s, x_mm, y_mm[, theta_rad].",
 )
-@click.option("--rate", "rate_hz", default=800.0, show_default=True, help="Sampling rate, Hz.")
-@click.option("--duration", "duration_s", default=10.0, show_default=True, help="Length, s.")
-@click.option("--seed", default=1, show_default=True, help="Seed of the run's noise.")
+@click.option("--rate", "rate_hz", default=800.0, type=POSITIVE, show_default=True, help="Sampling rate, Hz.")
+@click.option("--duration", "duration_s", default=10.0, type=POSITIVE, show_default=True, help="Length, s.")
+@click.option("--seed", default=1, type=SEED, show_default=True, help="Seed of the run's noise.")
 @click.option(
     "--sensor-seed",
     default=0,
+    type=SEED,
     show_default=True,
     help="Seed of the sensors' imperfections (the same platen across runs).",
 )
@@ -152,32 +218,63 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
 )
 @click.option("--harmonics", default="1,5", show_default=True, help="Fourier field: harmonics.")
 @click.option(
-    "--amplitude-v", default=0.4, show_default=True, help="Fourier field: fundamental amplitude, V."
+    "--amplitude-v",
+    default=0.4,
+    type=POSITIVE,
+    show_default=True,
+    help="Fourier field: fundamental amplitude, V.",
 )
-@click.option("--noise-mv", default=1.0, show_default=True, help="White reading noise, mV rms.")
-@click.option("--offset-mv", default=0.0, show_default=True, help="Channel offsets, mV (1 sigma).")
-@click.option("--gain-error", default=0.0, show_default=True, help="Relative gain errors (1 sigma).")
+@click.option("--noise-mv", default=1.0, type=NONNEG, show_default=True, help="White reading noise, mV rms.")
 @click.option(
-    "--misalign-deg", default=0.0, show_default=True, help="Sensor axis misalignment, deg (1 sigma)."
+    "--offset-mv", default=0.0, type=NONNEG, show_default=True, help="Channel offsets, mV (1 sigma)."
+)
+@click.option(
+    "--gain-error",
+    default=0.0,
+    type=Real(0, 1, max_open=True),
+    show_default=True,
+    help="Relative gain errors (1 sigma).",
+)
+@click.option(
+    "--misalign-deg",
+    default=0.0,
+    type=Real(0, 90),
+    show_default=True,
+    help="Sensor axis misalignment, deg (1 sigma).",
 )
 @click.option(
     "--sensor-pos-error-mm",
     default=0.0,
+    type=NONNEG,
     show_default=True,
     help="Sensor position errors on the platen, mm (1 sigma).",
 )
 @click.option(
-    "--axis-error-deg", default=0.0, show_default=True, help="Each channel's own in-plane axis error, deg."
+    "--axis-error-deg",
+    default=0.0,
+    type=Real(0, 90),
+    show_default=True,
+    help="Each channel's own in-plane axis error, deg.",
 )
 @click.option(
-    "--tilt-deg", default=0.0, show_default=True, help="Each channel's out-of-plane axis tilt, deg."
+    "--tilt-deg",
+    default=0.0,
+    type=Real(0, 90),
+    show_default=True,
+    help="Each channel's out-of-plane axis tilt, deg.",
 )
 @click.option(
     "--uniform-errors",
     is_flag=True,
     help="Sensor errors are tolerances: drawn uniformly within +-value, not as 1-sigma normals.",
 )
-@click.option("--pitches", default=12, show_default=True, help="Halbach: array size in pitches.")
+@click.option(
+    "--pitches",
+    default=12,
+    type=click.IntRange(1, 1000),
+    show_default=True,
+    help="Halbach: array size in pitches.",
+)
 @click.option(
     "--pattern",
     type=click.Choice(["superposed", "crossed"]),
@@ -188,26 +285,34 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
 @click.option(
     "--gap-mm",
     default=None,
-    type=float,
+    type=POSITIVE,
     help="Air gap, mm (Fourier: the truth moved there by the Laplace decay; Halbach: the "
     "array's gap); adds a z_mm column. Default: the layout's.",
 )
 @click.option(
     "--remanence-spread",
     default=0.0,
+    type=Real(0, 1, max_open=True),
     show_default=True,
     help="Halbach: per-magnet remanence spread (0.01 = 1%).",
 )
 @click.option(
     "--direction-error-deg",
     default=0.0,
+    type=Real(0, 90),
     show_default=True,
     help="Halbach: magnetization direction error, deg.",
 )
 @click.option(
-    "--magnet-pos-error-mm", default=0.0, show_default=True, help="Halbach: magnet position error, mm."
+    "--magnet-pos-error-mm",
+    default=0.0,
+    type=NONNEG,
+    show_default=True,
+    help="Halbach: magnet position error, mm.",
 )
-@click.option("--magnet-seed", default=0, show_default=True, help="Halbach: seed of the fabrication errors.")
+@click.option(
+    "--magnet-seed", default=0, type=SEED, show_default=True, help="Halbach: seed of the fabrication errors."
+)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Log Parquet to write.")
 def simulate(
     layout,
@@ -238,12 +343,12 @@ def simulate(
     output,
 ):
     """Simulate a Hall log with the truth in its reference columns."""
-    import math
-
+    from .atomic import check_outputs
     from .layout import load_layout
     from .simulate import Imperfections
     from .simulate import simulate as run
 
+    check_outputs({output: ".parquet"})
     lay = load_layout(layout)
     hs = _harmonics(harmonics)
     if hs == "auto":
@@ -304,7 +409,9 @@ def simulate(
     show_default=True,
     help="Basis: the seeds' separable form, the full 2D series, or auto.",
 )
-@click.option("--gap-mm", default=None, type=float, help="Air gap the fit holds at (default: the layout's).")
+@click.option(
+    "--gap-mm", default=None, type=POSITIVE, help="Air gap the fit holds at (default: the layout's)."
+)
 @click.option(
     "--shared",
     is_flag=True,
@@ -313,10 +420,12 @@ def simulate(
 )
 def fit(log, output, harmonics, basis, gap_mm, shared):
     """Fit the field model to a log's reference positions (batch least squares)."""
+    from .atomic import check_outputs
     from .fit import fit as run
 
+    check_outputs({output: ".json"})
     res = run(log, output, basis=basis, harmonics=_harmonics(harmonics), gap_mm=gap_mm, shared=shared)
-    click.echo(res.summary())
+    click.echo(res.summary(), err=str(output) == "-")  # stdout carries the model then
 
 
 # the other commands live in their own modules and register on `main`

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .cli import _say, main
+from .cli import POSITIVE, _say, main
 
 
 def _smooth(value):
@@ -14,8 +14,8 @@ def _smooth(value):
         v = float(value)
     except ValueError:
         raise click.BadParameter(f"expected a number or auto; got {value!r}") from None
-    if not v > 0:
-        raise click.BadParameter(f"must be positive; got {value!r}")
+    if not (v > 0 and v != float("inf")):
+        raise click.BadParameter(f"must be a finite positive number; got {value!r}")
     return v
 
 
@@ -34,11 +34,11 @@ def _smooth(value):
     show_default=True,
     help="lut: a 2D table of the position error; field: residual maps of the field added to --model.",
 )
-@click.option("--cell-mm", default=1.0, show_default=True, help="lut: cell size, mm.")
+@click.option("--cell-mm", default=1.0, type=POSITIVE, show_default=True, help="lut: cell size, mm.")
 @click.option("--periodic", is_flag=True, help="lut: fold the positions into one pitch.")
 @click.option(
     "--min-count",
-    type=int,
+    type=click.IntRange(1),
     default=None,
     help="Fewest samples in a cell for it to count (lut: valid samples per cell, "
     "default 5; field: samples of a sensor per map cell, default 2).",
@@ -69,6 +69,7 @@ def _smooth(value):
 @click.option(
     "--map-step-mm",
     default=2.0,
+    type=POSITIVE,
     show_default=True,
     help="field: knot spacing of the cubic B-spline maps, mm.",
 )
@@ -105,6 +106,7 @@ def calibrate(
     lut:   magpipe calibrate TRAJ.parquet --reference LOG.parquet -o CAL.parquet
     field: magpipe calibrate --reference LOG.parquet --kind field --model M.json -o M2.json
     """
+    from .atomic import check_outputs
     from .calibrate import calibrate as run
 
     if kind == "lut" and traj is None:
@@ -113,6 +115,7 @@ def calibrate(
         )
     if kind == "field" and model_path is None:
         raise click.UsageError("calibrate --kind field needs --model, the model to map")
+    check_outputs({output: ".parquet" if kind == "lut" else ".json"})
     res = run(
         traj,
         reference,
@@ -161,7 +164,9 @@ def calibrate(
 )
 def apply_cal(traj, caltable, outside, force, output):
     """Correct a trajectory with a calibration table (bilinear, never extrapolated)."""
+    from .atomic import check_outputs
     from .calibrate import apply_cal as run
 
+    check_outputs({output: ".parquet"})
     res = run(traj, caltable, output, outside=outside, force=force)
     _say(res.summary())

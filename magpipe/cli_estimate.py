@@ -6,7 +6,10 @@ import sys
 
 import click
 
-from .cli import _say, main
+from .cli import FINITE, POSITIVE, Real, _say, main
+from .errors import GateFailed
+
+REACQUIRE_WARN = 0.05  # share of samples re-acquired above which a run is flagged as slow
 
 
 def _progress_bar(quiet, label):
@@ -55,14 +58,30 @@ def _progress_bar(quiet, label):
     show_default=True,
     help="2: x, y with theta held; 3: x, y, theta.",
 )
-@click.option("--theta-rad", default=0.0, show_default=True, help="Theta held when --dof 2, rad.")
-@click.option("--start-x-mm", type=float, default=None, help="Approximate start x (chooses the pitch).")
-@click.option("--start-y-mm", type=float, default=None, help="Approximate start y (chooses the pitch).")
-@click.option("--alpha", default=0.2, show_default=True, help="glsdc: scale of each correction.")
-@click.option("--accel-std", default=2000.0, show_default=True, help="ekf/ukf: process noise, mm/s^2.")
-@click.option("--ukf-alpha", default=0.5, show_default=True, help="ukf: sigma-point spread alpha.")
-@click.option("--ukf-beta", default=2.0, show_default=True, help="ukf: beta (2 for Gaussian).")
-@click.option("--ukf-kappa", default=0.0, show_default=True, help="ukf: kappa.")
+@click.option(
+    "--theta-rad", default=0.0, type=Real(-7, 7), show_default=True, help="Theta held when --dof 2, rad."
+)
+@click.option("--start-x-mm", type=FINITE, default=None, help="Approximate start x (chooses the pitch).")
+@click.option("--start-y-mm", type=FINITE, default=None, help="Approximate start y (chooses the pitch).")
+@click.option(
+    "--alpha",
+    default=0.2,
+    type=Real(0, 1, min_open=True),
+    show_default=True,
+    help="glsdc: scale of each correction.",
+)
+@click.option(
+    "--accel-std", default=2000.0, type=POSITIVE, show_default=True, help="ekf/ukf: process noise, mm/s^2."
+)
+@click.option(
+    "--ukf-alpha",
+    default=0.5,
+    type=Real(0, 1, min_open=True),
+    show_default=True,
+    help="ukf: sigma-point spread alpha.",
+)
+@click.option("--ukf-beta", default=2.0, type=Real(0), show_default=True, help="ukf: beta (2 for Gaussian).")
+@click.option("--ukf-kappa", default=0.0, type=Real(-3), show_default=True, help="ukf: kappa.")
 @click.option(
     "--estimate-amplitude",
     is_flag=True,
@@ -71,16 +90,17 @@ def _progress_bar(quiet, label):
 @click.option(
     "--huber",
     default=0.0,
+    type=Real(0),
     show_default=True,
     help="nls/glsdc: Huber threshold in sigmas for a robust loss (0: off).",
 )
 @click.option(
     "--noise-mv",
-    type=float,
+    type=POSITIVE,
     default=None,
     help="Reading noise, mV rms (default: the model's fit residual per channel).",
 )
-@click.option("--gap-mm", type=float, default=None, help="Air gap to evaluate the model at.")
+@click.option("--gap-mm", type=POSITIVE, default=None, help="Air gap to evaluate the model at.")
 @click.option(
     "--caltable",
     type=click.Path(dir_okay=False),
@@ -95,7 +115,18 @@ def _progress_bar(quiet, label):
 )
 @click.option("--force", is_flag=True, help="Apply a table built for another model or layout.")
 @click.option(
-    "--batch-rows", default=100_000, show_default=True, help="Rows per streamed batch (memory ~1.8 kB a row)."
+    "--batch-rows",
+    default=100_000,
+    type=click.IntRange(1),
+    show_default=True,
+    help="Rows per streamed batch (memory ~1.8 kB a row).",
+)
+@click.option(
+    "--min-valid",
+    default=0.5,
+    type=Real(0, 1),
+    show_default=True,
+    help="Exit with code 3 (the output still written) when fewer samples than this share are valid.",
 )
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
 @click.option(
@@ -122,13 +153,16 @@ def estimate(
     caltable_outside,
     force,
     batch_rows,
+    min_valid,
     quiet,
     output,
 ):
     """Estimate the trajectory of a log with a solver (absolute, periods counted)."""
+    from .atomic import check_outputs
     from .estimate import estimate as run
     from .solvers.base import SolverSettings
 
+    check_outputs({output: ".parquet"})
     settings = SolverSettings(
         dof=int(dof),
         theta_rad=theta_rad,
@@ -163,24 +197,57 @@ def estimate(
             close()
     if not quiet:
         _say(res.summary())
+    warning = _reacquire_warning(res, int(dof))
+    if warning:
+        _say(warning)
+    if res.samples and res.valid < min_valid * res.samples:
+        raise GateFailed(
+            f"{output}: only {res.valid} of {res.samples} samples valid "
+            f"({100 * res.valid / res.samples:.1f} %), below --min-valid {min_valid:g}; "
+            "the output is written, but check the model, --dof and the layout"
+        )
+
+
+def _reacquire_warning(res, dof):
+    """A line on a run that re-acquired more than a few per cent of its samples, or None."""
+    n = res.events.get("reacquired", 0) + res.events.get("lost_lock", 0)  # both solve globally
+    if not res.samples or n <= REACQUIRE_WARN * res.samples:
+        return None
+    causes = [
+        "the model does not fit this run (another field, gap or fit run: compare `fit`'s residual)",
+        "the layout's sensor positions or axes are not the head's",
+        "the air gap differs from the model's (--gap-mm)",
+    ]
+    if dof == 2:
+        causes.insert(0, "the stage rotates but --dof 2 holds theta (try --dof 3)")
+    else:
+        causes.append("the stage moves faster than the solver's motion model allows")
+    return (
+        f"warning: {n} of {res.samples} samples ({100 * n / res.samples:.0f} %) were re-acquired "
+        "(solved again globally, or without lock: slow and less accurate); likely causes: "
+        + "; ".join(causes)
+    )
 
 
 @main.command()
 @click.argument("traj", type=click.Path(dir_okay=False))
-@click.option("--pitch-mm", type=float, default=None, help="Pitch (default: from the file's layout).")
-@click.option("--zero-x-mm", type=float, default=None, help="Mechanical zero x (default: layout's).")
-@click.option("--zero-y-mm", type=float, default=None, help="Mechanical zero y (default: layout's).")
+@click.option("--pitch-mm", type=POSITIVE, default=None, help="Pitch (default: from the file's layout).")
+@click.option("--zero-x-mm", type=FINITE, default=None, help="Mechanical zero x (default: layout's).")
+@click.option("--zero-y-mm", type=FINITE, default=None, help="Mechanical zero y (default: layout's).")
 @click.option(
     "--ambiguous-rad",
     default=2.827,
+    type=Real(0, 3.141592653589793, min_open=True),
     show_default=True,
     help="A jump at least this large (rad, up to pi) is counted as ambiguous.",
 )
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Parquet to write.")
 def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, output):
     """Count whole pitches crossed in a trajectory of within-pitch phases or positions."""
+    from .atomic import check_outputs
     from .unwrap import unwrap as run
 
+    check_outputs({output: ".parquet"})
     res = run(
         traj, output, pitch_mm=pitch_mm, zero_x_mm=zero_x_mm, zero_y_mm=zero_y_mm, ambiguous_rad=ambiguous_rad
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .cli import _say, main
+from .cli import POSITIVE, Real, _say, main
 from .errors import GateFailed
 
 
@@ -39,7 +39,7 @@ from .errors import GateFailed
 @click.option(
     "--mcap-max-rate",
     "mcap_max_rate_hz",
-    type=float,
+    type=POSITIVE,
     default=200.0,
     show_default=True,
     help="Decimate the MCAP's streams to at most this rate, Hz.",
@@ -64,14 +64,14 @@ from .errors import GateFailed
 )
 @click.option(
     "--noise-mv",
-    type=float,
+    type=POSITIVE,
     default=None,
     help="The sensors' own reading noise for the Cramer-Rao bound, mV (default: the noise "
     "the estimate assumed, which includes a model's residual error).",
 )
 @click.option(
     "--fail-above-um",
-    type=float,
+    type=Real(0),
     default=None,
     help="Exit with code 3 when the --metric error of x or y exceeds this, um.",
 )
@@ -100,10 +100,12 @@ def report(
 
     Several trajectories are put side by side (e.g. before/after calibration).
     """
+    from .atomic import check_outputs
     from .report import report as run
 
     if json_path == "-" and mcap == "-":
         raise click.UsageError("only one of --json and --mcap can write to stdout (-)")
+    check_outputs([(output, ".parquet"), (json_path, ".json"), (mcap, ".mcap"), (plots, "/")])
     to_stdout = "-" in (json_path, mcap)
 
     def show(res):
@@ -150,13 +152,24 @@ def report(
     show_default=True,
     help="2: x, y (theta held at 0); 3: x, y, theta over --theta-range-deg.",
 )
-@click.option("--grid", "grid_n", type=int, default=24, show_default=True, help="Grid points per pitch axis.")
 @click.option(
-    "--theta-range-deg", type=float, default=16.0, show_default=True, help="dof 3: half-range of theta, deg."
+    "--grid",
+    "grid_n",
+    type=click.IntRange(2, 1000),
+    default=24,
+    show_default=True,
+    help="Grid points per pitch axis.",
+)
+@click.option(
+    "--theta-range-deg",
+    type=Real(0, 180),
+    default=16.0,
+    show_default=True,
+    help="dof 3: half-range of theta, deg.",
 )
 @click.option(
     "--sigmas",
-    type=float,
+    type=POSITIVE,
     default=3.0,
     show_default=True,
     help="Readings closer than this (noise-weighted norm) count as ambiguous.",
@@ -175,8 +188,10 @@ def report(
 )
 def layout_check(layout, model, dof, grid_n, theta_range_deg, sigmas, field_from, plots):
     """Check a sensor layout before building it: Cramer-Rao bound and ambiguity over a pitch."""
+    from .atomic import check_outputs
     from .layout_check import layout_check as run
 
+    check_outputs([(plots, "/")])
     res = run(
         layout,
         model,

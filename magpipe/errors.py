@@ -15,6 +15,7 @@ __all__ = [
     "ModelError",
     "SolverError",
     "GateFailed",
+    "UsageError",
 ]
 
 
@@ -71,3 +72,9 @@ class GateFailed(MagpipeError):
     """A report's ``--fail-above-um`` gate was exceeded (exit code 3)."""
 
     exit_code = 3
+
+
+class UsageError(InputError):
+    """A request that cannot be carried out as given, e.g. binary output to a terminal (exit 2)."""
+
+    exit_code = 2

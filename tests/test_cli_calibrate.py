@@ -195,8 +195,8 @@ def test_errors_leave_no_output(files, tmp_path):
     r = _run("calibrate", traj, "--reference", log, "-o", traj)
     assert r.exit_code == 1 and "output would overwrite the input" in r.output
     r = _run("calibrate", traj, "--reference", log, "--cell-mm", "-1", "-o", out)
-    assert r.exit_code == 1
-    assert r.output == "Error: cell size must be a positive number of mm; got -1.0\n"
+    assert r.exit_code == 2  # a usage error (issue 14): the library's own check stays for API callers
+    assert "Invalid value for '--cell-mm': -1.0 is not in the range x>0." in r.output
     r = _run(
         "calibrate",
         traj,
@@ -259,6 +259,6 @@ def test_calibrate_field(files, tmp_path):
         "-o",
         tmp_path / "m3.json",
     )
-    assert r.exit_code == 1
-    assert r.output == "Error: map step must be a positive number of mm; got 0.0\n"
+    assert r.exit_code == 2
+    assert "Invalid value for '--map-step-mm': 0.0 is not in the range x>0." in r.output
     assert not (tmp_path / "m3.json").exists()
