@@ -76,11 +76,19 @@ class IngestResult:
     source : str
         The input as named in messages (``<stdin>`` for standard input).
     t_first_s, t_last_s : float
-        First and last time written (s).
+        First and last time written (s; relative to ``epoch_offset_s`` when there is one).
     columns : dict
         Output column -> source column (or field) it came from.
     notes : tuple of str
         Anything else worth a line (blank lines skipped, other MCAP messages skipped).
+    epoch_offset_s : int or None
+        Whole seconds subtracted from the time column (epoch timestamps), kept in the log's
+        metadata as ``epoch_offset_s``; None when the times were already small.
+    interval_s, jitter_s, max_gap_s : float
+        Median sample interval, rms deviation of the other intervals from it (gaps left out)
+        and the largest interval (s).
+    n_gaps : int
+        Intervals longer than 2 median intervals.
     """
 
     output: str
@@ -94,12 +102,22 @@ class IngestResult:
     t_last_s: float = math.nan
     columns: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    epoch_offset_s: int | None = None
+    interval_s: float = math.nan
+    jitter_s: float = math.nan
+    max_gap_s: float = math.nan
+    n_gaps: int = 0
+
+    @property
+    def duration_s(self):
+        return self.t_last_s - self.t_first_s if self.rows else math.nan
 
     def summary(self):
         """A few lines saying what was read and written, for the CLI to print."""
-        span = f"t_s {self.t_first_s:.6g} to {self.t_last_s:.6g} s"
+        span = f"{self.duration_s:.6g} s"
         if self.rows > 1 and self.t_last_s > self.t_first_s:
-            span += f" ({(self.rows - 1) / (self.t_last_s - self.t_first_s):.6g} Hz)"
+            span += f" at {(self.rows - 1) / (self.t_last_s - self.t_first_s):.6g} Hz"
+        span += f" (t_s {self.t_first_s:.6g} to {self.t_last_s:.6g} s)"
         ref = ", ".join(self.reference) or "none"
         rows = f"{self.rows} row{'s' if self.rows != 1 else ''}"
         lines = [
@@ -114,6 +132,21 @@ class IngestResult:
             )
         else:
             lines.append("empty/NaN readings: none")
+        if self.epoch_offset_s is not None:
+            import datetime
+
+            when = datetime.datetime.fromtimestamp(self.epoch_offset_s, datetime.UTC)
+            lines.append(
+                f"t_s is relative to epoch {self.epoch_offset_s} s ({when:%Y-%m-%dT%H:%M:%SZ} if Unix "
+                "time), kept in the log's metadata as epoch_offset_s"
+            )
+        if self.rows > 2 and math.isfinite(self.interval_s):
+            ms = 1e3
+            lines.append(
+                f"timing: interval {ms * self.interval_s:.6g} ms (median), jitter "
+                f"{ms * self.jitter_s:.3g} ms rms, largest gap {ms * self.max_gap_s:.6g} ms, "
+                f"{self.n_gaps} gap{'s' if self.n_gaps != 1 else ''} over 2 intervals"
+            )
         lines.extend(self.notes)
         return "\n".join(lines)
 
@@ -561,6 +594,73 @@ def _seconds(t, div):
     return t / div if div != 1 else t
 
 
+EPOCH_MIN_S = 1e6  # a first time this large (11.6 days) is an epoch timestamp, not a run's clock
+
+
+def _epoch_offset(traw, div):
+    """Whole seconds to subtract from raw times (units 1/div s) whose first value is an epoch."""
+    first = traw[0]
+    if not np.isfinite(first) or abs(first) < EPOCH_MIN_S * div:
+        return None
+    if traw.dtype.kind in "iu":
+        return int(first) // div
+    return math.floor(float(first) / div)
+
+
+def _shift(traw, offset, div):
+    """Raw times minus ``offset`` seconds, exactly for integer times."""
+    if not offset:
+        return traw
+    if traw.dtype.kind == "u":  # unsigned would wrap below the offset and pass the order check
+        traw = traw.astype(np.int64) if traw.max() < 2**63 else traw.astype(np.float64)
+    if traw.dtype.kind in "iu":
+        return traw - np.int64(offset * div)
+    return traw - float(offset) * div
+
+
+class _Timing:
+    """Streaming statistics of the sample intervals: median, jitter, gaps."""
+
+    SETTLE = 1000  # intervals the median is taken over
+
+    def __init__(self):
+        self.buf, self.have = [], 0
+        self.interval = None
+        self.n_gaps = self.n_ok = 0
+        self.max_gap = -math.inf
+        self.sq = 0.0
+
+    def add(self, dt):
+        if self.interval is None:
+            self.buf.append(dt)
+            self.have += len(dt)
+            if self.have >= self.SETTLE:
+                self._settle()
+        elif len(dt):
+            self._count(dt)
+
+    def _settle(self):
+        d = np.concatenate(self.buf) if self.buf else np.empty(0)
+        self.buf = []
+        self.interval = float(np.median(d)) if len(d) else math.nan
+        if len(d):
+            self._count(d)
+
+    def _count(self, dt):
+        self.max_gap = max(self.max_gap, float(dt.max()))
+        gap = dt > 2 * self.interval
+        self.n_gaps += int(gap.sum())
+        dev = dt[~gap] - self.interval
+        self.sq += float(dev @ dev)
+        self.n_ok += len(dev)
+
+    def finish(self):
+        if self.interval is None:
+            self._settle()
+        jitter = math.sqrt(self.sq / self.n_ok) if self.n_ok else math.nan
+        return self.interval, jitter, (self.max_gap if self.n_ok or self.n_gaps else math.nan), self.n_gaps
+
+
 def _num(v):
     return str(int(v)) if np.asarray(v).dtype.kind in "iu" else repr(float(v))
 
@@ -621,6 +721,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
         source_meta["topic"] = topic
     nan_counts = np.zeros(len(layout.channels), dtype=np.int64)
     last_t, last_raw, t_first, rows_done = -np.inf, None, math.nan, 0
+    offset, timing = None, _Timing()
     batches = src.batches(plan.wanted, batch_rows, required=(plan.time,))
     try:
         # Parquet encoding releases the GIL: write batch k while batch k+1 is parsed.
@@ -628,8 +729,14 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
             pending = None
             for rows, cols in _rebatch(batches, batch_rows):
                 traw = cols[plan.time]
-                t = _seconds(traw, div)
+                if not rows_done:
+                    offset = _epoch_offset(traw, div)
+                    if offset is not None:
+                        source_meta["time"]["epoch_offset_s"] = offset
+                        writer.set_meta(epoch_offset_s=offset, source=source_meta)
+                t = _seconds(_shift(traw, offset, div), div)
                 _check_time(t, traw, rows, last_t, last_raw, plan.time_name, src)
+                timing.add(np.diff(t) if not rows_done else np.diff(t, prepend=last_t))
                 readings = np.empty((len(t), len(plan.channels)))
                 for j, col in enumerate(plan.channels):
                     raw = cols[col]
@@ -653,6 +760,8 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
                 raise InputError(
                     "no data rows" + (" after the header" if src.format == "csv" else ""), path=src.label
                 )
+    except BrokenPipeError:  # the reader of our stdout went away: the CLI ends quietly
+        raise
     except OSError as exc:  # the reader turns its own OSErrors into FormatError: this is output
         raise InputError(
             f"cannot write the output ({exc.strerror or _first_line(exc)})", path=output
@@ -660,6 +769,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
     finally:
         batches.close()
     notes = tuple(getattr(src, "notes", ()))
+    interval, jitter, max_gap, n_gaps = timing.finish()
     return IngestResult(
         output=str(output),
         source_format=src.format,
@@ -672,4 +782,9 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
         t_last_s=float(last_t) if rows_done else math.nan,
         columns=columns,
         notes=notes,
+        epoch_offset_s=offset,
+        interval_s=interval,
+        jitter_s=jitter,
+        max_gap_s=max_gap,
+        n_gaps=n_gaps,
     )

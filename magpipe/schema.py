@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from pathlib import Path
 
 from .errors import FormatError
@@ -21,14 +22,36 @@ def load_schema(name):
 
 
 def _where(error):
-    parts = []
-    for p in error.absolute_path:
-        parts.append(f"[{p}]" if isinstance(p, int) else (f".{p}" if parts else str(p)))
-    return "".join(parts) or "top level"
+    return _join(error.absolute_path)
+
+
+def _first_nonfinite(doc):
+    """The path (list of keys) and value of the first NaN or infinite number in ``doc``, or None."""
+    stack = [((), doc)]
+    while stack:
+        where, node = stack.pop()
+        if isinstance(node, float) and not math.isfinite(node):
+            return list(where), node
+        if isinstance(node, dict):
+            stack.extend(((*where, k), v) for k, v in reversed(list(node.items())))
+        elif isinstance(node, list):
+            stack.extend(((*where, i), v) for i, v in reversed(list(enumerate(node))))
+    return None
+
+
+def _join(parts):
+    out = ""
+    for p in parts:
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "top level"
 
 
 def validate(doc, name, path):
-    """Check ``doc`` against schema ``name``; raise FormatError naming ``path`` and the field."""
+    """Check ``doc`` against schema ``name``; raise FormatError naming ``path`` and the field.
+
+    Besides the schema, every number must be finite: JSON as Python writes it may hold
+    ``NaN`` or ``Infinity``, which no schema type rules out.
+    """
     import jsonschema
 
     validator = jsonschema.Draft202012Validator(load_schema(name))
@@ -39,6 +62,9 @@ def validate(doc, name, path):
     if errors:
         err = errors[0]
         raise FormatError(f"{_where(err)}: {err.message}", path=path)
+    bad = _first_nonfinite(doc)
+    if bad is not None:
+        raise FormatError(f"{_join(bad[0])}: expected a finite number; got {bad[1]}", path=path)
     return doc
 
 

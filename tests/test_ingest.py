@@ -272,7 +272,7 @@ def test_blank_lines_and_spaces(tmp_path):
     raw.write_text("t_s,A_x,A_y,B_x,B_y,C_x,C_y\n\n0,1,2,3,4,5,6\n\n0,1,2,3,4,5,6\n")
     with pytest.raises(InputError) as err:
         ingest(raw, "kawato3", tmp_path / "log.parquet")
-    assert str(err.value) == (f"{raw} row 4, column t_s: t_s must increase; got 0.0 after 0.0 (line 5)")
+    assert str(err.value) == (f"{raw} row 4, column t_s: t_s must increase; got 0 after 0 (line 5)")
     raw.write_text("t_s,A_x,A_y,B_x,B_y,C_x,C_y\n0,1,2,3,4,5,6\n   \n")
     with pytest.raises(FormatError) as err:
         ingest(raw, "kawato3", tmp_path / "log.parquet")
@@ -375,7 +375,7 @@ BAD_CSV = [
         "time-back",
         H + row(0) + row(2) + row(1),
         InputError,
-        "row 3, column t_s: t_s must increase; got 1.0 after 2.0 (line 4)",
+        "row 3, column t_s: t_s must increase; got 1 after 2 (line 4)",
     ),
     (
         "time-empty",

@@ -188,6 +188,18 @@ def to_float(arr, rows, column, label, decimal_comma=False, line_offset=None):
     return out.to_numpy(zero_copy_only=False).astype(np.float64, copy=False)
 
 
+def _as_int(arr):
+    """int64 values of an Arrow string array of integers (epoch nanoseconds stay exact), or None."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    try:
+        out = pc.cast(pc.utf8_trim_whitespace(arr), pa.int64())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    return None if out.null_count else out.to_numpy(zero_copy_only=False)
+
+
 def _first_bad(arr):
     """Index of the first cell Arrow cannot cast to float64 (bisection; error path only)."""
     import pyarrow as pa
@@ -321,9 +333,9 @@ class CsvSource:
                 if isinstance(src, str):
                     src = stack.enter_context(open(src, "rb"))
                 src = _SpacesToTabs(src, self.label)
-            yield from self._read(src, wanted)
+            yield from self._read(src, wanted, required)
 
-    def _read(self, src, wanted):
+    def _read(self, src, wanted, required=()):
         import pyarrow as pa
         import pyarrow.compute as pc
         import pyarrow.csv as pcsv
@@ -361,7 +373,12 @@ class CsvSource:
                         rows = rows[~blank]
                         self.blank_rows += int(blank.sum())
                 cols = {
+                    c: (_as_int(a) if c in required else None) for c, a in zip(wanted, arrays, strict=True)
+                }
+                cols = {
                     c: to_float(a, rows, c, self.label, self._decimal_comma, 1)
+                    if cols[c] is None
+                    else cols[c]
                     for c, a in zip(wanted, arrays, strict=True)
                 }
                 yield rows, cols
