@@ -429,4 +429,4 @@ def fit(log, output, harmonics, basis, gap_mm, shared):
 
 
 # the other commands live in their own modules and register on `main`
-from . import cli_calibrate, cli_estimate, cli_report  # noqa: E402,F401
+from . import cli_batch, cli_calibrate, cli_estimate, cli_report  # noqa: E402,F401

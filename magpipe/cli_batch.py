@@ -1,0 +1,89 @@
+"""The ``batch`` command (registered on :data:`magpipe.cli.main`): a thin layer over magpipe.batch."""
+
+from __future__ import annotations
+
+import click
+
+from .cli import _say, main
+
+
+def _progress(rec, done, total, failed):
+    width = len(str(total))
+    if rec["status"] == "ok":
+        what = f"ok in {rec.get('wall_s') or 0:.1f} s"
+    else:
+        what = f"FAILED: {rec['error']}"
+    _say(
+        f"[{done:>{width}}/{total}] {rec['label']}: {what}" + (f" ({failed} failed so far)" if failed else "")
+    )
+
+
+@main.command()
+@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.option(
+    "-o",
+    "--output",
+    "outdir",
+    required=True,
+    type=click.Path(file_okay=False),
+    help="OUTDIR: a folder per run (OUTDIR/<label>/) and summary.parquet, summary.json.",
+)
+@click.option(
+    "--workers",
+    type=int,
+    default=None,
+    help="Workers of a local dask cluster, one process and one thread each (default: the cores).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDRESS",
+    help="Use a running dask scheduler instead, e.g. tcp://10.0.0.5:8786.",
+)
+@click.option("--force", is_flag=True, help="Redo the runs whose outputs are up to date.")
+@click.option(
+    "--fail-above-um",
+    type=float,
+    default=None,
+    help="Exit with code 3 when the --metric error of x or y of any run exceeds this, um.",
+)
+@click.option(
+    "--metric",
+    type=click.Choice(["max", "rmse", "p95", "p99"]),
+    default="max",
+    show_default=True,
+    help="Error statistic that --fail-above-um gates.",
+)
+def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
+    """Run a manifest's estimates and reports on dask.distributed, one summary for all.
+
+    MANIFEST is a CSV with columns label, log, model and optionally solver, dof,
+    reference, caltable, start_x_mm, start_y_mm (paths relative to the manifest).
+    Runs whose inputs and options are unchanged since their outputs were written are
+    skipped. Exit 1 when a run failed, 3 when the gate failed.
+    """
+    from .batch import batch as run
+    from .errors import MagpipeError
+
+    try:
+        res = run(
+            manifest,
+            outdir,
+            workers=workers,
+            scheduler=scheduler,
+            force=force,
+            fail_above_um=fail_above_um,
+            metric=metric,
+            progress=_progress,
+            note=_say,
+        )
+    except MagpipeError as exc:
+        if getattr(exc, "result", None) is not None:
+            _finish(exc.result)
+        raise
+    _finish(res)
+
+
+def _finish(res):
+    click.echo(res.table())
+    _say(f"summary: {res.outputs['summary']}, {res.outputs['json']}")
