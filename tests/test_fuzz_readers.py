@@ -9,11 +9,13 @@ import os
 import tempfile
 from pathlib import Path
 
+import click
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from magpipe.cli import Real, main
 from magpipe.errors import MagpipeError
 from magpipe.ingest import ingest
 from magpipe.io.log import read_log, write_log
@@ -240,3 +242,93 @@ def test_read_json_deep_nesting(tmp_path):
     path.write_text("[" * 100_000 + "]" * 100_000)
     with pytest.raises(MagpipeError):
         load_layout(path)
+
+
+# -- every numeric CLI option: a finite number in its range, or a usage error (issue 14) ------
+
+
+def _numeric_options():
+    out = []
+    for name, cmd in sorted(main.commands.items()):
+        for p in cmd.params:
+            if isinstance(p.type, click.types.FloatParamType | click.types.IntParamType):
+                out.append((name, p.opts[0]))
+    return out
+
+
+def _required_args(cmd):
+    args = []
+    for p in cmd.params:
+        if not p.required:
+            continue
+        value = p.type.choices[0] if isinstance(p.type, click.Choice) else "a.parquet"
+        args += [value] if isinstance(p, click.Argument) else [p.opts[0], value]
+    return args
+
+
+def _param(name, opt):
+    return next(p for p in main.commands[name].params if p.opts[0] == opt)
+
+
+def test_every_numeric_option_has_a_range_type():
+    opts = _numeric_options()
+    assert len(opts) > 40  # simulate, estimate, report, ... all found
+    for name, opt in opts:
+        typ = _param(name, opt).type
+        assert isinstance(typ, Real | click.IntRange), f"{name} {opt}: {typ!r} takes nan or any number"
+
+
+def _accepts(typ, text):
+    """Whether ``text`` should be accepted: a finite number of the right kind inside the range."""
+    import math
+
+    try:
+        v = int(text) if isinstance(typ, click.IntRange) else float(text)
+    except ValueError:
+        return False
+    if isinstance(v, float) and not math.isfinite(v):
+        return False
+    if getattr(typ, "nonzero", False) and v == 0:
+        return False
+    lo, hi = typ.min, typ.max
+    if lo is not None and (v < lo or (typ.min_open and v == lo)):
+        return False
+    return not (hi is not None and (v > hi or (typ.max_open and v == hi)))
+
+
+NUMBER_TEXT = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(-(2**70), 2**70).map(str),
+    st.sampled_from(["nan", "NaN", "inf", "-inf", "Infinity", "1e309", "-0", "0", "1", "0.5", "", " 3"]),
+    st.text(alphabet="0123456789.-+eEinfa ", max_size=8),
+)
+
+
+@pytest.mark.parametrize(("name", "opt"), _numeric_options())
+def test_numeric_option_fuzz(name, opt):
+    import math
+
+    cmd = main.commands[name]
+    typ = _param(name, opt).type
+    base = _required_args(cmd)
+
+    def parse(text):
+        try:
+            with cmd.make_context(name, [*base, opt, text]) as ctx:
+                return True, ctx.params[_param(name, opt).name]
+        except click.UsageError as exc:  # BadParameter: click prints it and exits 2
+            assert exc.exit_code == 2
+            return False, None
+
+    for text in ("nan", "inf", "-inf"):
+        assert parse(text) == (False, None), f"{name} {opt} {text}"
+
+    @settings(max_examples=25, deadline=None, derandomize=True, database=None)
+    @given(NUMBER_TEXT)
+    def run(text):
+        ok, value = parse(text)
+        assert ok == _accepts(typ, text), f"{name} {opt} {text!r}"
+        if ok:
+            assert math.isfinite(value)
+
+    run()
