@@ -374,7 +374,9 @@ class _Engine:
                     f"cannot reach the dask scheduler at {scheduler} ({_one_line(exc)})"
                 ) from None
             n = len(self.client.scheduler_info().get("workers", {}))
-            self.describe = f"dask scheduler {scheduler} ({n} worker{'s' if n != 1 else ''})"
+            self.describe = f"dask scheduler {scheduler} " + (
+                f"({n} worker{'s' if n != 1 else ''})" if n else "(no worker yet: the runs wait for one)"
+            )
         else:
             import logging
 
@@ -461,6 +463,9 @@ def batch(
     out = Path(outdir)
     if out.exists() and not out.is_dir():
         raise InputError("is a file, expected an output folder", path=out)
+    from .atomic import check_outputs
+
+    check_outputs({out: "/"})
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .cli import _say, main
+from .cli import POSITIVE, _say, main
 
 
 def _progress(rec, done, total, failed):
@@ -30,7 +30,7 @@ def _progress(rec, done, total, failed):
 )
 @click.option(
     "--workers",
-    type=int,
+    type=click.IntRange(1, 4096),
     default=None,
     help="Workers of a local dask cluster, one process and one thread each (default: the cores).",
 )
@@ -43,7 +43,7 @@ def _progress(rec, done, total, failed):
 @click.option("--force", is_flag=True, help="Redo the runs whose outputs are up to date.")
 @click.option(
     "--fail-above-um",
-    type=float,
+    type=POSITIVE,
     default=None,
     help="Exit with code 3 when the --metric error of x or y of any run exceeds this, um.",
 )
