@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench lint clean clean-cache
+.PHONY: install demo test bench bench-batch lint clean clean-cache
 
 install: $(STAMP)
 
@@ -45,8 +45,12 @@ clean-cache:
 test: install
 	$(BIN)/python -m pytest -q
 
-bench: install
+bench: install bench-batch
 	$(BIN)/python benchmarks/run.py
+
+# magpipe batch with 1 and 2 dask workers on 4 logs of 10 s (wall time; also part of bench)
+bench-batch: install
+	$(BIN)/python benchmarks/batch.py
 
 lint: install
 	$(BIN)/ruff check magpipe tests benchmarks

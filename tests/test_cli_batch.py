@@ -26,12 +26,12 @@ from magpipe.fit import fit_log
 from magpipe.simulate import simulate
 
 GOOD = ("a", "b", "c", "d")
-SOLVERS = {"a": "ukf", "b": "ekf", "c": "ukf", "d": "ekf"}
+SOLVERS = {"a": "ukf", "b": "ekf", "c": "nls", "d": "glsdc"}
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    """Four 2 s circle logs, one truncated copy, a model; logs in a subfolder (relative paths)."""
+    """Four 2 s circle logs (+-5 deg: dof 3), a truncated copy, a model; logs in a subfolder."""
     d = tmp_path_factory.mktemp("batch")
     (d / "logs").mkdir()
     simulate("kawato3", d / "fit.parquet", trajectory="zigzag", duration_s=3.0, rate_hz=800, seed=31)
@@ -44,8 +44,10 @@ def data(tmp_path_factory):
 
 
 def _manifest(d, rows, name="manifest.csv"):
-    lines = ["label,log,model,reference,solver"]
-    lines += [f"{lab},logs/{log}.parquet,model.json,logs/{log}.parquet,{solver}" for lab, log, solver in rows]
+    lines = ["label,log,model,reference,solver,dof"]
+    lines += [
+        f"{lab},logs/{log}.parquet,model.json,logs/{log}.parquet,{solver},3" for lab, log, solver in rows
+    ]
     path = d / name
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -68,13 +70,16 @@ def _expected(d, out, lab):
     ref = pq.read_table(d / "logs" / f"{lab}.parquet").to_pydict()
     valid = np.asarray(tr["valid"])
     out = {"samples": len(valid), "valid_share": valid.mean()}
-    rx, ry = np.asarray(ref["x_mm"])[valid], np.asarray(ref["y_mm"])[valid]
-    std = crlb_std(load_model(d / "model.json"), rx, ry, np.asarray(ref["theta_rad"])[valid], 2)
-    for k, ax in enumerate(("x", "y")):
-        e = (np.asarray(tr[f"{ax}_mm"])[valid] - (rx, ry)[k]) * 1e3
-        out[f"rmse_{ax}_um"] = np.sqrt(np.mean(e**2))
-        out[f"max_{ax}_um"] = np.abs(e).max()
-        out[f"crlb_ratio_{ax}"] = out[f"rmse_{ax}_um"] / (np.sqrt(np.mean(std[:, k] ** 2)) * 1e3)
+    truth = [np.asarray(ref[c])[valid] for c in ("x_mm", "y_mm", "theta_rad")]
+    std = crlb_std(load_model(d / "model.json"), *truth, 3)
+    for k, (ax, col, unit, scale) in enumerate(
+        [("x", "x_mm", "um", 1e3), ("y", "y_mm", "um", 1e3), ("theta", "theta_rad", "urad", 1e6)]
+    ):
+        e = np.asarray(tr[col])[valid] - truth[k]
+        e = (e + np.pi) % (2 * np.pi) - np.pi if ax == "theta" else e
+        out[f"rmse_{ax}_{unit}"] = np.sqrt(np.mean(e**2)) * scale
+        out[f"max_{ax}_{unit}"] = np.abs(e).max() * scale
+        out[f"crlb_ratio_{ax}"] = np.sqrt(np.mean(e**2) / np.mean(std[:, k] ** 2))
     return out
 
 
@@ -106,12 +111,12 @@ def test_local_cluster_broken_log_rerun_and_force(data):
         if r["label"] == "broken":
             continue
         assert r["status"] == "ok" and r["error"] is None and not r["reused"]
-        assert r["solver"] == SOLVERS[r["label"]] and r["dof"] == 2
+        assert r["solver"] == SOLVERS[r["label"]] and r["dof"] == 3
         exp = _expected(d, out, r["label"])
         assert r["samples"] == exp["samples"] == 1600
         for k, v in exp.items():
             assert r[k] == pytest.approx(v, rel=1e-9), (r["label"], k)
-        assert r["rmse_theta_urad"] is None  # dof 2: theta is held, not estimated
+        assert r["valid_share"] > 0.99 and 0.8 < r["crlb_ratio_x"] < 1.3  # a sound run, not a slip
         assert r["samples_per_s"] > 0 and r["wall_s"] > 0
         files = sorted(p.name for p in (out / r["label"]).iterdir())
         assert files == ["report.parquet", "run.json", "summary.json", "trajectory.parquet"]
@@ -180,9 +185,8 @@ def dask_cluster(tmp_path):
             client.wait_for_workers(1, timeout=60)
         yield address
     finally:
-        for p in reversed(procs):
+        for p in reversed(procs):  # the worker first: it leaves while its scheduler is there
             p.terminate()
-        for p in reversed(procs):
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
