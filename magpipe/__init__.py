@@ -39,6 +39,8 @@ _API = {
     "fit_field_map": "fieldmap",
     "make_report": ("report", "report"),
     "check_layout": ("layout_check", "layout_check"),
+    "run_batch": ("batch", "batch"),
+    "read_manifest": "manifest",
 }
 
 __all__ = sorted(_API) + ["__version__"]
