@@ -213,16 +213,25 @@ def _assemble(layout, basis, harmonics, terms, qrs, gap_mm, path, spans):
         x, cond, unit_var = qrs[si].solve()
         if x is None or not np.isfinite(cond) or cond > COND_LIMIT:
             span_x, span_y = spans[1] - spans[0], spans[3] - spans[2]
-            why = ""
             if min(span_x, span_y) < layout.pitch_mm:
                 why = (
                     f": the reference covers {span_x:.1f} x {span_y:.1f} mm, less than one "
-                    f"pitch ({layout.pitch_mm} mm) in each direction"
+                    f"pitch ({layout.pitch_mm} mm) in each direction; record a run that covers "
+                    "at least one pitch in x and y (a raster or zigzag)"
+                )
+            else:  # the extent is there: the samples lie too far apart for the highest harmonic
+                h = max(harmonics)
+                gap = layout.pitch_mm / (2 * h)
+                why = (
+                    f": it covers {span_x:.1f} x {span_y:.1f} mm, but harmonic {h} is only "
+                    f"determined by samples less than about pitch/(2 x {h}) = {gap:.2g} mm apart "
+                    "across a pitch, and lines further apart (a zigzag's legs, a coarse raster) "
+                    f"leave it open; record lines at most {gap:.2g} mm apart (a raster) or fit "
+                    "fewer harmonics (--harmonics auto keeps those the run determines)"
                 )
             raise ModelError(
-                f"the reference cannot determine the coefficients of sensor {s.id} "
-                f"(condition number {cond:.3g}){why}; record a run that covers at least one "
-                "pitch in x and y (a raster or zigzag)",
+                f"the reference cannot determine the coefficients of sensor {s.id} ({basis} "
+                f"basis, harmonics {','.join(map(str, harmonics))}; condition number {cond:.3g}){why}",
                 path=path,
             )
         cond_all = max(cond_all, cond)

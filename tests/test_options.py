@@ -148,3 +148,18 @@ def test_epoch_timestamps_keep_their_precision(tmp_path):
     assert "t_s is relative to epoch 1700000000 s (2023-11-14T22:13:20Z" in r.stderr
     assert "largest gap 6.25 ms, 1 gap over 2 intervals" in r.stderr
     assert "interval 1.25 ms (median), jitter " in r.stderr
+
+
+def test_fit_refusal_says_what_is_missing(tmp_path):
+    log = tmp_path / "z.parquet"
+    assert run("simulate", "--trajectory", "zigzag", "--duration", 4, "-o", log).exit_code == 0
+    r = run("fit", log, "--terms", "full", "--harmonics", "1,3,5,7,9", "-o", tmp_path / "m.json")
+    assert r.exit_code == 1
+    assert "(full basis, harmonics 1,3,5,7,9; condition number" in r.stderr
+    assert "covers 101.6 x 101.6 mm, but harmonic 9 is only determined by samples less than" in r.stderr
+    assert "pitch/(2 x 9) = 2.8 mm apart" in r.stderr
+    assert "at least one pitch" not in r.stderr  # it covered two
+    short = tmp_path / "s.parquet"
+    assert run("simulate", "--trajectory", "standstill", "--duration", 1, "-o", short).exit_code == 0
+    r = run("fit", short, "-o", tmp_path / "m.json")
+    assert r.exit_code == 1 and "less than one pitch (50.8 mm) in each direction" in r.stderr
