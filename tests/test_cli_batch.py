@@ -21,9 +21,12 @@ from click.testing import CliRunner
 
 from magpipe.cli import main
 from magpipe.crlb import crlb_std
+from magpipe.estimate import estimate
 from magpipe.field.model import load_model
 from magpipe.fit import fit_log
+from magpipe.schema import validate
 from magpipe.simulate import simulate
+from magpipe.solvers.base import SolverSettings
 
 GOOD = ("a", "b", "c", "d")
 SOLVERS = {"a": "ukf", "b": "ekf", "c": "nls", "d": "glsdc"}
@@ -38,6 +41,9 @@ def data(tmp_path_factory):
     fit_log(d / "fit.parquet", "separable", (1, 5)).model.save(d / "model.json")
     for i, lab in enumerate(GOOD):
         simulate("kawato3", d / "logs" / f"{lab}.parquet", trajectory="circle", duration_s=2.0, seed=40 + i)
+    # compile (or load) every solver's kernels here once, so the workers only load numba's cache
+    for solver in set(SOLVERS.values()):
+        estimate(d / "fit.parquet", d / "model.json", d / "warm.parquet", solver, SolverSettings(dof=3))
     raw = (d / "logs" / "a.parquet").read_bytes()
     (d / "logs" / "broken.parquet").write_bytes(raw[: len(raw) // 2])
     return d
@@ -59,7 +65,7 @@ def _run(*args):
 
 def _summary(out):
     t = pq.read_table(out / "summary.parquet").to_pylist()
-    doc = json.loads((out / "summary.json").read_text())
+    doc = validate(json.loads((out / "summary.json").read_text()), "batch-summary", out / "summary.json")
     assert doc["runs"] == json.loads(json.dumps(t))  # the JSON holds the same rows
     return t, doc
 
@@ -202,7 +208,7 @@ def test_batch_on_a_running_scheduler_with_gate(data, dask_cluster, tmp_path):
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "magpipe", "batch", str(manifest), "-o", str(out)]
     cmd += ["--scheduler", dask_cluster]
-    first = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr
     assert f"2 runs on a dask scheduler {dask_cluster} (1 worker)" in first.stderr
     table, _ = _summary(out)
@@ -218,7 +224,7 @@ def test_batch_on_a_running_scheduler_with_gate(data, dask_cluster, tmp_path):
         [*cmd, "--fail-above-um", f"{cut:.6f}", "--metric", "rmse"],
         capture_output=True,
         text=True,
-        timeout=240,
+        timeout=600,
     )
     assert gated.returncode == 3, gated.stderr
     bad = table[int(np.argmax(worst))]["label"]
@@ -233,7 +239,7 @@ def test_batch_on_a_running_scheduler_with_gate(data, dask_cluster, tmp_path):
     _manifest(d, [("a", "a", "nls"), ("b", "b", "ekf")], name="two.csv")
     st = os.stat(d / "logs" / "b.parquet")
     os.utime(d / "logs" / "b.parquet", ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     assert "1 of 2 runs up to date" in res.stderr and "1 run on a dask scheduler" in res.stderr
     now = {lab: os.stat(out / lab / "trajectory.parquet").st_ino for lab in ("a", "b")}
