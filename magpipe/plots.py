@@ -1,9 +1,10 @@
 """Report plots as PNGs (matplotlib's Agg canvas, imported lazily; no pyplot state).
 
 With a reference: ``trajectory.png`` (estimate over reference, mm), ``error_time.png``
-(error against time, um), ``error_map.png`` (mean |error| binned over the plane, um) and
-``error_hist.png`` (error histogram, um).  Without one: ``trajectory.png`` and
-``residual_time.png`` (residual rms and NIS against time).
+(error against time, um; a row per run, symlog axes), ``error_map.png`` (mean |error|
+binned over the plane, um; a panel per run, one log colour scale) and ``error_hist.png``
+(error histograms, um; a row per run, samples beyond the range drawn counted in the legend).
+Without one: ``trajectory.png`` and ``residual_time.png`` (residual rms and NIS against time).
 """
 
 from __future__ import annotations
@@ -14,7 +15,14 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["write_plots", "write_bound_map", "PLOT_NAMES"]
+__all__ = [
+    "write_plots",
+    "write_bound_map",
+    "PLOT_NAMES",
+    "error_time_figure",
+    "error_map_figure",
+    "error_hist_figure",
+]
 
 PLOT_NAMES = ("trajectory.png", "error_time.png", "error_map.png", "error_hist.png")
 _MAX_LINE_POINTS = 20_000  # lines are thinned for drawing; histograms and maps use all samples
@@ -80,7 +88,7 @@ def _trajectory(folder, runs, log, out):
             r.cols["y_mm"][v][s],
             ".",
             ms=2,
-            label=f"estimate {r.label} ({r.solver})",
+            label=f"estimate {r.label} ({r.solver}; {int(v.sum())} valid samples)",
             zorder=2,
         )
     ax.set_xlabel("x (mm)")
@@ -94,31 +102,64 @@ def _trajectory(folder, runs, log, out):
     _save(fig, folder, "trajectory.png", out)
 
 
-def _error_time(folder, runs, out):
+def _bulk(values):
+    """(centre, half-width) of the bulk of ``values``: the median and 6 robust sigmas (from the
+    interquartile range), so that a few slips of millimetres do not set the scale."""
+    v = values[np.isfinite(values)]
+    if not v.size:
+        return 0.0, 1.0
+    q1, med, q3 = np.percentile(v, [25, 50, 75])
+    return float(med), max(6 * float(q3 - q1) / 1.349, 1e-3)
+
+
+def _linthresh(values):
+    """Where a symlog axis turns logarithmic: the bulk of the errors stays linear, spikes shrink."""
+    med, half = _bulk(values)
+    return abs(med) + half
+
+
+def error_time_figure(runs):
+    """The error-against-time figure: one row of panels per run (x, y[, theta]), symlog axes."""
     axes_names = ["x", "y"] + (["theta"] if any(r.dof == 3 for r in runs) else [])
-    fig = _figure(9.0, 2.6 * len(axes_names) + 0.6)
-    axs = fig.subplots(len(axes_names), 1, sharex=True, squeeze=False)[:, 0]
-    for r in runs:
+    n = len(runs)
+    fig = _figure(4.2 * len(axes_names) + 0.6, 2.4 * n + 0.8)
+    axs = fig.subplots(n, len(axes_names), sharex=True, squeeze=False)
+    for row, r in zip(axs, runs, strict=True):
         v = r.cols["valid"]
         s = _thin(int(v.sum()))
-        for a, name in zip(axs, axes_names, strict=True):
+        for a, name in zip(row, axes_names, strict=True):
+            unit = "µrad" if name == "theta" else "µm"
             if name == "theta" and r.dof != 3:
+                a.text(0.5, 0.5, "dof 2: theta held", ha="center", transform=a.transAxes)
+                a.set_yticks([])
                 continue
-            a.plot(r.cols["t_s"][v][s], r.err[name][v][s], lw=0.8, label=r.label)
-    for a, name in zip(axs, axes_names, strict=True):
-        unit = "urad" if name == "theta" else "um"
-        a.set_ylabel(f"error {name} ({unit.replace('u', 'µ', 1)})")
-        a.grid(alpha=0.3)
-        a.axhline(0.0, color="k", lw=0.5)
-    axs[-1].set_xlabel("t (s)")
-    axs[0].legend(loc="upper right", fontsize="small")
-    fig.suptitle("Position error (estimate − reference) against time, valid samples")
-    _save(fig, folder, "error_time.png", out)
+            e = r.err[name][v]
+            lin = _linthresh(e)
+            a.plot(r.cols["t_s"][v][s], e[s], lw=0.8, color="C0")
+            a.set_yscale("symlog", linthresh=lin)
+            a.axhline(0.0, color="k", lw=0.5)
+            a.grid(alpha=0.3)
+            a.set_ylabel(f"error {name} ({unit})")
+            a.set_title(f"{r.label}: {name} (linear within ±{lin:.3g} {unit})", fontsize="medium")
+    for a in axs[-1]:
+        a.set_xlabel("t (s)")
+    fig.suptitle(
+        "Position error (estimate − reference) against time, valid samples; one row per run\n"
+        "each axis linear over the bulk of its errors (median ± 6 robust σ), logarithmic beyond"
+    )
+    return fig
 
 
-def _error_map(folder, runs, log, out):
+def _error_time(folder, runs, out):
+    _save(error_time_figure(runs), folder, "error_time.png", out)
+
+
+def error_map_figure(runs, log):
+    """The error map: one panel per run, one logarithmic colour scale shared by all."""
+    from matplotlib.colors import LogNorm
+
     n = len(runs)
-    fig = _figure(6.0 * n + 1.0, 5.0)
+    fig = _figure(5.5 * n + 1.5, 5.0)
     axs = fig.subplots(1, n, squeeze=False)[0]
     rx_all, ry_all = log.reference["x_mm"], log.reference["y_mm"]
     lo = np.array([np.nanmin(rx_all), np.nanmin(ry_all)])
@@ -126,10 +167,11 @@ def _error_map(folder, runs, log, out):
     cell = max(float(np.max(hi - lo)), 1e-3) * 1.02 / _MAP_BINS  # square cells
     bins = []
     for k in range(2):
-        n = max(1, int(np.ceil((hi[k] - lo[k]) * 1.02 / cell)))
+        nb = max(1, int(np.ceil((hi[k] - lo[k]) * 1.02 / cell)))
         mid = 0.5 * (lo[k] + hi[k])
-        bins.append(mid + (np.arange(n + 1) - n / 2) * cell)
-    for a, r in zip(axs, runs, strict=True):
+        bins.append(mid + (np.arange(nb + 1) - nb / 2) * cell)
+    maps = []
+    for r in runs:
         v = r.cols["valid"]
         rx, ry = rx_all[r.ref_idx][v], ry_all[r.ref_idx][v]
         mag = np.hypot(r.err["x"][v], r.err["y"][v])
@@ -137,45 +179,69 @@ def _error_map(folder, runs, log, out):
         s, _, _ = np.histogram2d(rx[ok], ry[ok], bins=bins, weights=mag[ok])
         c, _, _ = np.histogram2d(rx[ok], ry[ok], bins=bins)
         with np.errstate(invalid="ignore", divide="ignore"):
-            m = np.where(c > 0, s / c, np.nan)
-        im = a.pcolormesh(bins[0], bins[1], np.ma.masked_invalid(m.T), cmap="viridis", shading="flat")
-        fig.colorbar(im, ax=a, label="mean |error| (µm)")
+            maps.append(np.where(c > 0, s / c, np.nan))
+    cells = np.concatenate([m[np.isfinite(m) & (m > 0)] for m in maps]) if maps else np.zeros(0)
+    vmin, vmax = (float(cells.min()), float(cells.max())) if cells.size else (1.0, 10.0)
+    norm = LogNorm(vmin=vmin, vmax=max(vmax, vmin * 1.0001))
+    im = None
+    for a, r, m in zip(axs, runs, maps, strict=True):
+        im = a.pcolormesh(
+            bins[0], bins[1], np.ma.masked_invalid(m.T), cmap="viridis", norm=norm, shading="flat"
+        )
         a.set_xlabel("reference x (mm)")
         a.set_ylabel("reference y (mm)")
         a.set_aspect("equal", adjustable="box")
-        a.set_title(f"{r.label}: mean |error| over the plane")
-    fig.suptitle("Error map (binned over reference x, y; empty bins blank)")
-    _save(fig, folder, "error_map.png", out)
+        a.set_title(f"{r.label}: median cell {np.nanmedian(m):.3g} µm" if np.isfinite(m).any() else r.label)
+    fig.colorbar(im, ax=list(axs), label="mean |error| in the cell (µm, log scale, same for every panel)")
+    fig.suptitle(
+        f"Error map: valid samples binned over reference x, y ({cell:.2g} mm cells; empty cells blank)"
+    )
+    return fig
+
+
+def _error_map(folder, runs, log, out):
+    _save(error_map_figure(runs, log), folder, "error_map.png", out)
+
+
+def error_hist_figure(runs):
+    """Error histograms: one row per run (x, y), each over the run's own range; what falls
+    outside that range is counted and said."""
+    axes_names = ["x", "y"]
+    n = len(runs)
+    fig = _figure(10.0, 3.0 * n + 0.8)
+    axs = fig.subplots(n, 2, squeeze=False)
+    for row, r in zip(axs, runs, strict=True):
+        for a, name in zip(row, axes_names, strict=True):
+            v = r.err[name][r.cols["valid"]]
+            v = v[np.isfinite(v)]
+            a.set_xlabel(f"error {name} (µm)")
+            a.set_ylabel("valid samples per bin")
+            a.grid(alpha=0.3)
+            if v.size == 0:
+                a.text(0.5, 0.5, "no valid samples", ha="center", transform=a.transAxes)
+                a.set_title(f"{r.label}: {name}", fontsize="medium")
+                continue
+            med, half = _bulk(v)  # slips of millimetres would squash the rest into one bin
+            lo, hi = max(float(v.min()), med - half), min(float(v.max()), med + half)
+            if hi <= lo:
+                lo, hi = lo - 1.0, hi + 1.0
+            outside = int(np.sum((v < lo) | (v > hi)))
+            a.hist(
+                v, bins=60, range=(lo, hi), histtype="stepfilled", alpha=0.7, label=f"{v.size} valid samples"
+            )
+            if outside:
+                a.plot([], [], " ", label=f"{outside} beyond [{lo:.3g}, {hi:.3g}] µm (slips?), not drawn")
+            a.legend(loc="upper right", fontsize="small")
+            a.set_title(f"{r.label}: {name}, bins of {(hi - lo) / 60:.3g} µm", fontsize="medium")
+    fig.suptitle(
+        "Error distribution (estimate − reference), valid samples; one row per run\n"
+        "each over the bulk of its own errors (median ± 6 robust σ); samples beyond are counted"
+    )
+    return fig
 
 
 def _error_hist(folder, runs, out):
-    axes_names = ["x", "y"]
-    fig = _figure(10.0, 4.5)
-    axs = fig.subplots(1, 2, squeeze=False)[0]
-    for a, name in zip(axs, axes_names, strict=True):
-        vals = [r.err[name][r.cols["valid"]] for r in runs]
-        vals = [v[np.isfinite(v)] for v in vals]
-        allv = np.concatenate(vals) if vals else np.zeros(0)
-        if allv.size == 0:
-            a.text(0.5, 0.5, "no valid samples", ha="center", transform=a.transAxes)
-        else:
-            lo, hi = float(allv.min()), float(allv.max())
-            q0, q1 = np.percentile(allv, [0.5, 99.5])
-            if hi - lo > 5 * (q1 - q0):  # outliers (slips) would squash the rest
-                lo, hi = q0 - 0.5 * (q1 - q0), q1 + 0.5 * (q1 - q0)
-            if hi <= lo:
-                lo, hi = lo - 1.0, hi + 1.0
-            for r, v in zip(runs, vals, strict=True):
-                outside = int(np.sum((v < lo) | (v > hi)))
-                lab = r.label + (f" ({outside} outside)" if outside else "")
-                a.hist(v, bins=60, range=(lo, hi), histtype="step", lw=1.2, label=lab)
-            a.legend(loc="upper right", fontsize="small")
-        a.set_xlabel(f"error {name} (µm)")
-        a.set_ylabel("samples")
-        a.grid(alpha=0.3)
-        a.set_title(f"{name} error histogram")
-    fig.suptitle("Error distribution (estimate − reference), valid samples")
-    _save(fig, folder, "error_hist.png", out)
+    _save(error_hist_figure(runs), folder, "error_hist.png", out)
 
 
 def _residuals(folder, runs, out):
