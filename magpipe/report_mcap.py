@@ -9,7 +9,10 @@ Channels (JSON messages, each with a JSON Schema; log time = ``t_s`` in integer 
 - ``/raw``: ``magpipe.RawReadings`` (the reference log's channels, V);
 - ``/caltable``: one ``foxglove.Grid`` of a calibration table (float32 fields).
 
-With several runs the per-run topics get a suffix, ``/pose/estimate/run1``.  Streams
+With several runs the per-run topics get a suffix of the run's index and label,
+``/pose/estimate/run1-nls_cal`` (label characters other than letters, digits, ``_``, ``-`` and
+``.`` become ``_``), and each channel's metadata holds ``run``, ``label``, ``trajectory`` and
+``solver``, so Foxglove shows which run a topic is.  Streams
 faster than ``max_rate_hz`` are decimated (the first sample of each 1/max_rate bucket of
 t_s, so streams sharing t_s keep the same samples); the ``magpipe`` metadata record says
 so.  Chunks are zstd-compressed.
@@ -243,6 +246,13 @@ def _grid_msg(ns, origin_mm, cell_mm, fields):
     }
 
 
+def _topic_part(label):
+    """A run label as a topic path component: letters, digits, _ - . kept, others _."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", str(label)) or "run"
+
+
 def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0):
     """Write the report MCAP to ``path`` (``-`` for stdout); return what went in.
 
@@ -263,10 +273,10 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
 
     from .atomic import atomic_path
 
-    streams = []  # (topic, schema name, ns (K,), message builder over the kept index)
+    streams = []  # (topic, schema name, ns (K,), message builder, ..., channel metadata)
     schemas = {}
 
-    def add(topic, schema, t_s, build):
+    def add(topic, schema, t_s, build, meta=None):
         keep = decimate(t_s, max_rate_hz)
         dt = np.median(np.diff(t_s)) if len(t_s) > 1 else 0.0
         streams.append(
@@ -278,6 +288,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 build,
                 len(t_s),
                 float(1 / dt) if dt > 0 else None,
+                meta or {},
             )
         )
 
@@ -300,8 +311,9 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
         )
         add("/raw", "magpipe.RawReadings", lt, lambda i, ns: {c: _f(raw[i, k]) for k, c in enumerate(ch)})
     for r in runs:
-        sfx = f"/run{r.index}" if multi else ""
+        sfx = f"/run{r.index}-{_topic_part(r.label)}" if multi else ""
         c = r.cols
+        rmeta = {"run": str(r.index), "label": r.label, "trajectory": str(r.path), "solver": r.solver}
         add(
             f"/pose/estimate{sfx}",
             "foxglove.PoseInFrame",
@@ -311,6 +323,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 if np.isfinite(c["x_mm"][i]) and np.isfinite(c["y_mm"][i])
                 else None
             ),
+            rmeta,
         )
         if r.err is not None:
             add(
@@ -323,6 +336,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                     "err_theta_urad": _f(e["theta"][i]),
                     "valid": bool(c["valid"][i]),
                 },
+                rmeta,
             )
         add(
             f"/residual{sfx}",
@@ -333,6 +347,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 "nis": _f(c["nis"][i]),
                 "iterations": int(c["iterations"][i]),
             },
+            rmeta,
         )
     grid = None
     if caltable is not None:
@@ -362,7 +377,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 topic=topic, message_encoding="json", schema_id=sids[schema], metadata=meta or {}
             )
 
-        ids = [channel(s[0], s[1]) for s in streams]
+        ids = [channel(s[0], s[1], s[7]) for s in streams]
         # interleave every stream in log-time order
         all_ns = np.concatenate([s[2] for s in streams]) if streams else np.zeros(0, np.int64)
         which = (

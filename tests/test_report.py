@@ -346,11 +346,13 @@ def test_mcap_every_sample_below_limit_and_missing_caltable(data, tmp_path):
     assert any("absent.parquet not found" in n for n in res.notes)
     summ, msgs, meta = _read_mcap(out)
     assert set(msgs) == {
-        "/pose/estimate/run0",
-        "/pose/estimate/run1",
-        "/residual/run0",
-        "/residual/run1",
-    }  # no reference: no /error, /raw, /pose/reference
+        "/pose/estimate/run0-nls",
+        "/pose/estimate/run1-glsdc",
+        "/residual/run0-nls",
+        "/residual/run1-glsdc",
+    }  # no reference: no /error, /raw, /pose/reference; each run's label in its topics
+    meta1 = msgs["/residual/run1-glsdc"][0][1].metadata
+    assert meta1["run"] == "1" and meta1["label"] == "glsdc" and meta1["trajectory"].endswith("glsdc.parquet")
     n = len(_cols(data / "nls.parquet")["t_s"])
     assert all(len(v) == n for v in msgs.values())
     assert meta["magpipe"]["decimated"] == "false"
