@@ -48,6 +48,7 @@ BATCH_FORMAT = "magpipe.batch/1"
 RUN_FORMAT = "magpipe.batch-run/1"
 TRAJECTORY, REPORT, REPORT_JSON, RUN_JSON = "trajectory.parquet", "report.parquet", "summary.json", "run.json"
 GATE_METRICS = ("max", "rmse", "p95", "p99")
+_NO_DASK = "magpipe batch needs dask.distributed: pip install 'magpipe[dask]'"
 _AXES = {"x": "um", "y": "um", "theta": "urad"}
 # the summary's columns and Arrow types: one row a run
 SUMMARY_COLUMNS = {
@@ -332,6 +333,17 @@ def _write_summary(outdir, rows, meta):
 def _check_options(specs, manifest, workers, scheduler, fail_above_um, metric):
     if workers is not None and scheduler is not None:
         raise InputError("give --workers (a local cluster) or --scheduler (a running one), not both")
+    if scheduler is not None:
+        try:
+            from distributed.comm.addressing import get_address_host_port
+        except ImportError:
+            raise MagpipeError(_NO_DASK) from None
+        try:  # before a Client exists: a half-made one hangs on its way out
+            get_address_host_port(scheduler)
+        except ValueError as exc:
+            raise InputError(
+                f"--scheduler: expected e.g. tcp://host:8786; got {scheduler!r} ({exc})"
+            ) from None
     if workers is not None and (int(workers) != workers or workers < 1):
         raise InputError(f"--workers must be a positive integer; got {workers}")
     if metric not in GATE_METRICS:
@@ -364,15 +376,14 @@ class _Engine:
         try:
             import dask.distributed as dd
         except ImportError:
-            raise MagpipeError("magpipe batch needs dask.distributed: pip install 'magpipe[dask]'") from None
+            raise MagpipeError(_NO_DASK) from None
         self.dd, self.cluster = dd, None
         if scheduler is not None:
             try:
                 self.client = dd.Client(scheduler, timeout="10s", set_as_default=False)
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise InputError(
-                    f"cannot reach the dask scheduler at {scheduler} ({_one_line(exc)})"
-                ) from None
+            except (OSError, TimeoutError) as exc:
+                msg = " ".join(str(exc).split()) or type(exc).__name__
+                raise InputError(f"cannot reach the dask scheduler at {scheduler} ({msg})") from None
             n = len(self.client.scheduler_info().get("workers", {}))
             self.describe = f"dask scheduler {scheduler} " + (
                 f"({n} worker{'s' if n != 1 else ''})" if n else "(no worker yet: the runs wait for one)"

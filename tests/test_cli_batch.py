@@ -306,6 +306,8 @@ def test_manifest_errors_name_row_and_column(data, tmp_path):
     )
     res = _run(m, "-o", tmp_path / "out", "--workers", 2, "--scheduler", "tcp://127.0.0.1:1")
     assert _err(res) == "Error: give --workers (a local cluster) or --scheduler (a running one), not both"
+    res = _run(m, "-o", tmp_path / "out", "--scheduler", "tcp://127.0.0.1")
+    assert _err(res).startswith("Error: --scheduler: expected e.g. tcp://host:8786; got 'tcp://127.0.0.1' (")
     assert _run(m, "-o", tmp_path / "out", "--workers", 0).exit_code == 2
 
 
