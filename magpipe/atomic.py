@@ -10,8 +10,8 @@ Where ``-o`` points decides how it is written:
   whole output is made (in a temp file under ``$TMPDIR``), so a failure sends
   nothing; binary output to a terminal is refused (exit 2).
 
-Temp files are named ``.magpipe-<pid>-<random><suffix>.tmp``; each run sweeps the
-folder it writes in of those whose process is gone (a SIGKILL'd run's leftovers).
+Temp files are named ``.magpipe-<pid>-<host>-<random><suffix>.tmp``; each run sweeps the
+folder it writes in of this host's whose process is gone (a SIGKILL'd run's leftovers).
 An output path that is one of the inputs is refused.
 """
 
@@ -30,7 +30,14 @@ from .errors import InputError, UsageError
 __all__ = ["atomic_path", "check_not_input", "check_outputs", "sweep_stale", "BINARY_SUFFIXES"]
 
 BINARY_SUFFIXES = (".parquet", ".mcap", ".png", ".npz")
-_TMP = re.compile(r"^\.magpipe-(\d+)-[^/]*\.tmp$")
+_TMP = re.compile(r"^\.magpipe-(\d+)-([A-Za-z0-9_.]*)-[^/]*\.tmp$")
+
+
+def _host():
+    """This machine's name as it goes into temp file names (a pid means nothing elsewhere)."""
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())[:40]
 
 
 def check_not_input(output, inputs):
@@ -137,8 +144,8 @@ def sweep_stale(folder):
         return removed
     for name in names:
         m = _TMP.match(name)
-        if m is None or _alive(int(m.group(1))):
-            continue
+        if m is None or m.group(2) != _host() or _alive(int(m.group(1))):
+            continue  # not ours, another machine's (a shared folder), or its run goes on
         with contextlib.suppress(OSError):
             os.unlink(os.path.join(folder, name))
             removed.append(name)
@@ -185,7 +192,7 @@ def atomic_path(path, suffix=None):
     sweep_stale(folder if folder is not None else tempfile.gettempdir())
     try:
         fd, tmp = tempfile.mkstemp(
-            prefix=f".magpipe-{os.getpid()}-", suffix=(suffix or "") + ".tmp", dir=folder
+            prefix=f".magpipe-{os.getpid()}-{_host()}-", suffix=(suffix or "") + ".tmp", dir=folder
         )
     except OSError as exc:
         raise InputError(f"cannot write the output ({exc.strerror})", path=path) from None

@@ -163,7 +163,7 @@ def test_temp_file_of_a_killed_run_is_swept(small, tmp_path):
     p = subprocess.Popen([sys.executable, "-c", _WRITER, str(out)], stdout=subprocess.PIPE, text=True)
     with p.stdout:
         tmp = p.stdout.readline().strip()
-    assert os.path.basename(tmp).startswith(f".magpipe-{p.pid}-")
+    assert os.path.basename(tmp).startswith(f".magpipe-{p.pid}-")  # pid, host, random part
     # a live run's temp file is left alone
     assert sweep_stale(tmp_path) == [] and os.path.exists(tmp)
     p.send_signal(signal.SIGKILL)
