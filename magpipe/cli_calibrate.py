@@ -19,6 +19,18 @@ def _smooth(value):
     return v
 
 
+def _map_step(ctx, param, value):
+    if value == "auto":
+        return "auto"
+    try:
+        v = float(value)
+    except ValueError:
+        raise click.BadParameter(f"expected a number of mm or auto; got {value!r}") from None
+    if not (v > 0 and v != float("inf")):
+        raise click.BadParameter(f"must be a finite positive number; got {value!r}")
+    return v
+
+
 @main.command()
 @click.argument("traj", required=False, type=click.Path(dir_okay=False))
 @click.option(
@@ -68,10 +80,11 @@ def _smooth(value):
 )
 @click.option(
     "--map-step-mm",
-    default=2.0,
-    type=POSITIVE,
+    default="auto",
+    callback=_map_step,
     show_default=True,
-    help="field: knot spacing of the cubic B-spline maps, mm.",
+    help="field: knot spacing of the cubic B-spline maps, mm, or auto (from the gap down to "
+    "the run's line spacing, chosen by held-out residual).",
 )
 @click.option(
     "--smooth",

@@ -47,10 +47,17 @@ __all__ = [
     "residual_field_v",
     "bspline3_weights",
     "DEFAULT_STEP_MM",
+    "STEP_LADDER",
+    "step_candidates",
+    "taper_knots",
     "SMOOTH_CANDIDATES",
 ]
 
-DEFAULT_STEP_MM = 2.0
+DEFAULT_STEP_MM = "auto"
+STEP_LADDER = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # mm, about sqrt(2) apart
+STEP_GAIN = 0.97  # a finer step must cut the held-out residual by 3 % to be tried further
+MAX_KNOTS = 30_000  # knots per sensor map that auto may choose (the solve's memory and time)
+GAP_TOL_MM = 1e-3
 SMOOTH_CANDIDATES = (1e-3, 1e-2, 1e-1, 1.0)
 SMOOTH_RANGE = (1e-7, 1e3)  # auto goes past the candidates' ends up to these
 DEFAULT_MIN_COUNT = 2
@@ -58,6 +65,8 @@ GAIN_MIN_THETA_RAD = np.deg2rad(1.0)  # fit a sensor's x/y gain ratio only above
 _CLOSE = 1  # cells of the closing that bridges gaps between raster lines
 _HOLDOUT = 5  # sample i is held out (for choosing the smoothing) when i % 5 == 2
 _BATCH = 200_000
+_TRACK_MM = 0.2
+_TRACK_MAX = 400_000
 
 
 @dataclass
@@ -124,21 +133,115 @@ def _cells(px_mm, py_mm, origin_mm, step_mm, shape):
 def residual_field_v(rmap, sensor_index, px_mm, py_mm):
     """World field (N, 3) in V of one sensor's residual map at world points, and inside (N,).
 
-    Zero where a point lies outside the map (as the kernels do: no correction there).
+    Zero where a point lies beyond the map's grid (as the kernels do: no correction there);
+    ``inside`` is False there and in the map's taper band (where the kernels flag it).
     The numpy twin of the map part of :func:`magpipe.field.kernels.predict`.
     """
     coef = np.asarray(rmap.coef[sensor_index], float)  # (3, Gx, Gy)
-    iu, iv, u, v, inside = _cells(
-        px_mm, py_mm, np.asarray(rmap.origin_mm)[sensor_index], float(rmap.step_mm), coef.shape[1:]
-    )
+    origin, step = np.asarray(rmap.origin_mm)[sensor_index], float(rmap.step_mm)
+    iu, iv, u, v, on_grid = _cells(px_mm, py_mm, origin, step, coef.shape[1:])
     wu, wv = bspline3_weights(u), bspline3_weights(v)
     out = np.zeros((len(iu), 3))
     for a in range(4):
         for b in range(4):
             w = wu[:, a] * wv[:, b]
             out += coef[:, iu + a, iv + b].T * w[:, None]
-    out[~inside] = 0.0
+    out[~on_grid] = 0.0
+    pad = int(rmap.info.get("margin_knots", 0))
+    inner = np.array(coef.shape[1:]) - 2 * pad
+    *_, inside = _cells(px_mm, py_mm, origin + pad * step, step, inner)
     return out, inside
+
+
+def taper_knots(step_mm):
+    """Knots a map is padded with on each side: a ramp of about 2 mm down to zero, then 3
+    zero knots (so the spline reaches zero with its first and second derivatives)."""
+    return 3 + max(2, int(round(2.0 / float(step_mm))))
+
+
+def _taper_pad(coef, pad):
+    """Coefficients (S, 3, Gx, Gy) padded by ``pad`` knots a side: the edge knots' values
+    times a smooth ramp from 1 to 0 over ``pad - 3`` knots, then zeros."""
+    n_ramp = pad - 3
+    k = np.arange(1, n_ramp + 1) / (n_ramp + 1)
+    ramp = 1.0 - k * k * (3.0 - 2.0 * k)  # smoothstep down: knot 1 .. n_ramp out from the edge
+    out = coef
+    for ax in (2, 3):
+        n = out.shape[ax]
+        edge_lo = np.take(out, [0], axis=ax)
+        edge_hi = np.take(out, [n - 1], axis=ax)
+        shape = [1, 1, 1, 1]
+        shape[ax] = n_ramp
+        r = ramp.reshape(shape)
+        zeros = np.zeros(out.shape[:ax] + (3,) + out.shape[ax + 1 :])
+        lo_band = np.flip(edge_lo * r, axis=ax)  # outermost ramp knot first
+        hi_band = edge_hi * r
+        out = np.concatenate([zeros, lo_band, out, hi_band, zeros], axis=ax)
+    return out
+
+
+def step_candidates(line_spacing_mm, gap_mm, extent_mm):
+    """Knot spacings (mm, coarse to fine) that ``step_mm="auto"`` tries.
+
+    From the gap (a field's detail at height z is about z wide: coarser knots miss it)
+    down to the run's line spacing (finer knots between the lines are fixed by the
+    smoothing alone), never finer than :data:`MAX_KNOTS` allows over the swept extent.
+    """
+    ls = np.asarray(line_spacing_mm, float)
+    ls = float(np.nanmax(ls)) if np.isfinite(ls).any() else 0.0
+    ext = np.asarray(extent_mm, float).reshape(-1, 2)
+    fine = max(ls, 0.25 * float(gap_mm), float(np.sqrt(np.max(np.prod(ext + 1.0, axis=1)) / MAX_KNOTS)))
+    coarse = max(float(gap_mm), fine)
+    out = [s for s in STEP_LADDER if fine * 0.999 <= s <= coarse * 1.2]
+    if not out:
+        out = [min(STEP_LADDER, key=lambda s: abs(np.log(s / coarse)))]
+    return sorted(out, reverse=True)
+
+
+class _Track:
+    """A sensor's world track kept at about :data:`_TRACK_MM` of path between points, for
+    the run's line spacing (bounded: at most :data:`_TRACK_MAX` points)."""
+
+    def __init__(self):
+        self.pts, self.arc = [], []
+        self.s = 0.0
+        self.last = None
+        self.n = 0
+
+    def add(self, pw):
+        prev = pw[:1] if self.last is None else self.last[None]
+        seg = np.hypot(*np.diff(np.vstack([prev, pw]), axis=0).T)
+        arc = self.s + np.cumsum(seg)
+        keep = np.flatnonzero(np.diff(np.floor(np.concatenate([[self.s], arc]) / _TRACK_MM)) > 0)
+        if self.last is None:
+            keep = np.union1d([0], keep)
+        keep = keep[: max(_TRACK_MAX - self.n, 0)]
+        self.pts.append(pw[keep])
+        self.arc.append(arc[keep])
+        self.n += len(keep)
+        self.s = float(arc[-1])
+        self.last = pw[-1].copy()
+
+    def line_spacing(self):
+        """The 90th percentile of the distance (mm) from a point of the track to the nearest
+        point of another pass (one not reached along the track within three times that
+        distance): the spacing of a raster's lines, the widest gap of a zigzag's; NaN for a
+        single pass."""
+        from scipy.spatial import cKDTree
+
+        if not self.pts:
+            return float("nan")
+        pts, arc = np.concatenate(self.pts), np.concatenate(self.arc)
+        if len(pts) < 8:
+            return float("nan")
+        tree = cKDTree(pts)
+        q = np.arange(0, len(pts), max(1, len(pts) // 3000))
+        k = min(64, len(pts))
+        dist, idx = tree.query(pts[q], k=k)
+        other = np.abs(arc[idx] - arc[q][:, None]) > 3.0 * dist + 4 * _TRACK_MM
+        d = np.where(other, dist, np.inf).min(axis=1)
+        d = d[np.isfinite(d)]
+        return float(np.quantile(d, 0.9)) if len(d) > 0.2 * len(q) else float("nan")
 
 
 def _batches(source, batch_rows=_BATCH):
@@ -339,9 +442,15 @@ def fit_field_map(
 
     Parameters
     ----------
-    source : Log or path of a log with reference columns x_mm, y_mm (theta_rad)
-    model : FieldModel or path; an existing residual map is replaced, not refined
-    step_mm : float, the spline's knot spacing, mm
+    source : Log or path of a log with reference columns x_mm, y_mm (theta_rad, z_mm)
+    model : FieldModel or path; an existing residual map is replaced, not refined.  A log
+        whose ``z_mm`` is another gap than the model's moves the model there first
+        (:meth:`FieldModel.with_gap`): the maps hold at the log's gap
+    step_mm : float or ``"auto"``: the spline's knot spacing, mm.  ``auto`` tries the steps of
+        :data:`STEP_LADDER` from the run's line spacing (the median distance from a sensor's
+        track to its nearest other pass; finer knots between the lines are not determined)
+        up to the gap (the field's finest detail is about the gap wide), coarse to fine
+        while the held-out residual falls, and keeps the one with the smallest
     smooth : float or ``"auto"``: curvature weight relative to the mean data weight per
         coefficient; ``auto`` tries :data:`SMOOTH_CANDIDATES` per sensor (and further decades
         up to :data:`SMOOTH_RANGE` while the best is at an end) and keeps the one with the
@@ -353,43 +462,128 @@ def fit_field_map(
         reads ``off + g (R(theta) (F + M))``; with ``a = reading - off`` the residual is
         ``M + eps a`` (x channel) and ``M - eps a`` (y), linear in (M, eps), so eps is one
         more unknown per sensor, unpenalized; ``g_x = 1 / (1 - eps)``, ``g_y = 1 / (1 + eps)``
+
+    The maps end in a band of :func:`taper_knots` knots where they fall smoothly to zero
+    (the plain model beyond): a pose leaving the maps moves its estimate smoothly, never
+    by a jump; the solvers flag it (``F_OUTSIDE_MAP``) from the band's inner edge on.
     """
-    from .estimate import check_model_fits_log, model_fingerprint
+    from .estimate import check_model_fits_log
 
     path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
     model_path = model_path if model_path is not None else "<model>"
     base = replace(load_model(model), residual_map=None, gain=None)
-    step = float(step_mm)
-    if not np.isfinite(step) or step <= 0:
-        raise InputError(f"map step must be a positive number of mm; got {step_mm}")
+    auto_step = isinstance(step_mm, str) and step_mm == "auto"
+    if not auto_step:
+        try:
+            step = float(step_mm)
+        except (TypeError, ValueError):
+            step = float("nan")
+        if not np.isfinite(step) or step <= 0:
+            raise InputError(f"map step must be a positive number of mm or auto; got {step_mm}")
     if smooth != "auto":
         smooth = float(smooth)
         if not np.isfinite(smooth) or smooth <= 0:  # unregularized fine maps go unstable
             raise InputError(f"smooth must be a positive number or auto; got {smooth}")
     if int(min_count) < 1:
         raise InputError(f"min count must be at least 1; got {min_count}")
-    lay = base.layout
-    sensors = lay.sensors
+    sensors = base.layout.sensors
     n_s = len(sensors)
 
-    # pass 1: the world extent each sensor swept
+    # pass 1: the world extent each sensor swept, the log's gap, the tracks' line spacing
     lo = np.full((n_s, 2), np.inf)
     hi = np.full((n_s, 2), -np.inf)
+    tracks = [_Track() for _ in sensors]
+    z_lo, z_hi = np.inf, -np.inf
     n_rows = 0
     for lg in _batches(source):
         if n_rows == 0:
             check_model_fits_log(base, lg.layout, path, model_path)
         poses, ok = _poses(lg, path)
         n_rows += len(lg)
+        z = lg.reference.get("z_mm")
+        if z is not None and np.isfinite(z[ok]).any():
+            z_lo, z_hi = min(z_lo, float(np.nanmin(z[ok]))), max(z_hi, float(np.nanmax(z[ok])))
         for si, s in enumerate(sensors):
             pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
             if len(pw):
                 lo[si] = np.minimum(lo[si], pw.min(0))
                 hi[si] = np.maximum(hi[si], pw.max(0))
+                tracks[si].add(pw)
     if n_rows == 0:
         raise InputError("the log has no samples", path=path)
     if not np.all(np.isfinite(lo)):
         raise InputError("the log has no sample with a finite reference pose", path=path)
+    gap_note = None
+    if np.isfinite(z_lo):
+        if z_hi - z_lo > GAP_TOL_MM:
+            raise InputError(
+                f"the log's gap z_mm varies from {z_lo:g} to {z_hi:g} mm; a field map holds at "
+                "one gap: calibrate on a run at a constant gap",
+                path=path,
+                column="z_mm",
+            )
+        z_run = 0.5 * (z_lo + z_hi)
+        if abs(z_run - base.gap_mm) > GAP_TOL_MM:
+            gap_note = {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
+            base = base.with_gap(z_run)
+    spacing = [t.line_spacing() for t in tracks]
+    common = dict(
+        smooth=smooth,
+        min_count=int(min_count),
+        path=path,
+        model_path=model_path,
+        fit_gain=fit_gain,
+        lo=lo,
+        hi=hi,
+        n_rows=n_rows,
+    )
+    if not auto_step:
+        res = _fit_at(source, base, step, **common)
+    else:
+        cands = step_candidates(spacing, base.gap_mm, hi - lo)
+        tried, res = [], None
+        for st in cands:  # coarse to fine: stop once a finer step no longer helps
+            try:
+                r = _fit_at(source, base, st, **common)
+            except ModelError:  # too fine for the run's coverage
+                break
+            tried.append({"step_mm": st, "holdout_rms_v": r.info["holdout_score_v"]})
+            if res is None or r.info["holdout_score_v"] < res.info["holdout_score_v"]:
+                better = res is None or r.info["holdout_score_v"] < STEP_GAIN * res.info["holdout_score_v"]
+                res = r
+                if not better:
+                    break
+            else:
+                break
+        if res is None:
+            raise ModelError(
+                f"no knot spacing from {cands[0]:g} to {cands[-1]:g} mm fits the run: it is too "
+                "sparse for a field map; pass --map-step-mm",
+                path=path,
+            )
+        res.info["step_choice"] = {
+            "mode": "auto",
+            "line_spacing_mm": {
+                s.id: (None if not np.isfinite(v) else float(v))
+                for s, v in zip(sensors, spacing, strict=True)
+            },
+            "gap_mm": float(base.gap_mm),
+            "candidates_mm": [float(c) for c in cands],
+            "tried": tried,
+            "chosen_mm": float(res.info["step_mm"]),
+        }
+    if gap_note is not None:
+        res.info["gap_moved"] = gap_note
+    return res
+
+
+def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain, lo, hi, n_rows):
+    """The maps at one knot spacing (passes 2 and 3 and the solve): a FieldCalResult."""
+    from .estimate import model_fingerprint
+
+    lay = base.layout
+    sensors = lay.sensors
+    n_s = len(sensors)
 
     # pass 2: samples per cell (cells aligned to multiples of the step in world X, Y)
     c0 = np.floor(lo / step).astype(np.int64)
@@ -571,7 +765,14 @@ def fit_field_map(
         "samples_in_map": {s.id: int(used[si]) for si, s in enumerate(sensors)},
         "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
     }
-    rmap = ResidualMap(step_mm=step, origin_mm=origin, coef=coef, info=info)
+    info["holdout_score_v"] = float(np.sqrt(np.mean([v**2 for v in holdout_rms.values()])))
+    pad = taper_knots(step)
+    info["margin_knots"] = pad
+    info["taper"] = (
+        f"each map falls smoothly to zero over {pad - 3} knots beyond its fitted grid and is zero "
+        "over the last 3 (the plain model beyond); flagged outside from the fitted grid's edge"
+    )
+    rmap = ResidualMap(step_mm=step, origin_mm=origin - pad * step, coef=_taper_pad(coef, pad), info=info)
     # the solvers' noise: the held-out residual (what the map does between the raster's
     # lines), never less than the residual on the data it was fitted to
     held = np.array([holdout_rms.get(c, np.nan) for c in ch])

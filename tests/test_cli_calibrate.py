@@ -260,5 +260,5 @@ def test_calibrate_field(files, tmp_path):
         tmp_path / "m3.json",
     )
     assert r.exit_code == 2
-    assert "Invalid value for '--map-step-mm': 0.0 is not in the range x>0." in r.output
+    assert "Invalid value for '--map-step-mm': must be a finite positive number; got '0'" in r.output
     assert not (tmp_path / "m3.json").exists()

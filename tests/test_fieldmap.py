@@ -215,7 +215,7 @@ def test_field_map_errors(runs, tmp_path):
     no_ref = Log(cal.t_s, cal.readings_v, cal.layout, {}, cal.meta)
     with pytest.raises(InputError, match="needs reference columns x_mm and y_mm"):
         fit_field_map(no_ref, model)
-    with pytest.raises(InputError, match="map step must be a positive number of mm; got -1"):
+    with pytest.raises(InputError, match="map step must be a positive number of mm or auto; got -1"):
         fit_field_map(cal, model, step_mm=-1)
     with pytest.raises(InputError, match="smooth must be a positive number or auto; got 0.0"):
         fit_field_map(cal, model, smooth=0)

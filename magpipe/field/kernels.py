@@ -23,7 +23,8 @@ reads the body-frame component of its sensor's field, times its gain, plus an of
 that makes the readings depend on theta in a way no world-frame field can.)
 
 An optional residual map per sensor and component (a uniform cubic B-spline over
-world X, Y) adds to ``F_sj`` where it is defined (calibrated field models).
+world X, Y) adds to ``F_sj`` where it is defined (calibrated field models); ``outside`` flags
+a sensor beyond the fitted grid (``map_shape``), inside the taper band around it too.
 """
 
 from __future__ import annotations
@@ -303,10 +304,15 @@ def _field(
             gv = (py - map_origin[si, 1]) / map_step
             iu = int(np.floor(gu))
             iv = int(np.floor(gv))
-            # spline support: coefficients iu..iu+3 cover [iu+1, iu+2) in knot units
-            if iu < 0 or iv < 0 or iu + 3 >= map_shape[si, 0] or iv + 3 >= map_shape[si, 1]:
+            # spline support: coefficients iu..iu+3 cover [iu+1, iu+2) in knot units; the
+            # fitted grid (map_shape) sits centred in map_coef's, inside a taper band
+            gx = map_coef.shape[2]
+            gy = map_coef.shape[3]
+            bx = (gx - map_shape[si, 0]) // 2
+            by = (gy - map_shape[si, 1]) // 2
+            if iu < bx or iv < by or iu + 3 >= bx + map_shape[si, 0] or iv + 3 >= by + map_shape[si, 1]:
                 outside[si] = 1
-            else:
+            if iu >= 0 and iv >= 0 and iu + 3 < gx and iv + 3 < gy:
                 u0, u1, u2, u3, du0, du1, du2, du3 = _bspline3(gu - iu)
                 v0, v1, v2, v3, dv0, dv1, dv2, dv3 = _bspline3(gv - iv)
                 wu = (u0, u1, u2, u3)

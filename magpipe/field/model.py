@@ -63,7 +63,7 @@ class ModelArrays(NamedTuple):
     map_coef: np.ndarray  # (S, 3, Gx, Gy) V, or (S, 3, 0, 0) without maps
     map_origin: np.ndarray  # (S, 2) mm
     map_step: float  # mm
-    map_shape: np.ndarray  # (S, 2) int64
+    map_shape: np.ndarray  # (S, 2) int64, the fitted grid (map_coef's, less a taper band a side)
     gain: np.ndarray  # (C,) relative channel gains (1 unless calibrated)
 
 
@@ -149,7 +149,9 @@ class FieldModel:
             mc = np.ascontiguousarray(rm.coef, dtype=np.float64)
             mo = np.ascontiguousarray(rm.origin_mm, dtype=np.float64)
             step = float(rm.step_mm)
-            shape = np.tile(np.array(mc.shape[2:], dtype=np.int64), (n_s, 1))
+            # the fitted grid inside the taper band (see magpipe.fieldmap): flagged outside it
+            pad = int(rm.info.get("margin_knots", 0))
+            shape = np.tile(np.array(mc.shape[2:], dtype=np.int64) - 2 * pad, (n_s, 1))
         terms, coef = self.terms, self.coef
         if self.basis == "full":
             terms, coef = _dense_form(terms, coef, self.harmonics)
