@@ -23,6 +23,7 @@ OPTIONAL_COLUMNS = ("solver", "dof", "reference", "caltable", "start_x_mm", "sta
 MANIFEST_COLUMNS = REQUIRED_COLUMNS + OPTIONAL_COLUMNS
 SOLVERS = ("nls", "glsdc", "ekf", "ukf")
 FILE_COLUMNS = ("log", "model", "reference", "caltable")
+RESERVED_LABELS = ("summary.parquet", "summary.json")  # OUTDIR's own files
 # a label names the run's folder: no separators, no leading dot, nothing a shell needs quoted
 _LABEL = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,127}$")
 
@@ -117,6 +118,10 @@ def _spec(row_no, values, base, path):
             f"a label names the run's folder: letters, digits, '.', '_' and '-', not starting "
             f"with '.' or '-', at most 128; got {label!r}",
             **where("label"),
+        )
+    if label.casefold() in RESERVED_LABELS:
+        raise InputError(
+            f"{label!r} is the name of the batch's summary file; choose another label", **where("label")
         )
     solver = values.get("solver") or "nls"
     if solver not in SOLVERS:

@@ -290,6 +290,10 @@ def test_manifest_errors_name_row_and_column(data, tmp_path):
     assert case(f"label,log,model\n../up,{log},{model}\n").startswith(
         "Error: m.csv row 1, column label: a label names the run's folder"
     )
+    assert case(f"label,log,model\nSummary.json,{log},{model}\n") == (
+        "Error: m.csv row 1, column label: 'Summary.json' is the name of the batch's summary file; "
+        "choose another label"
+    )
     assert case(f"label,log,model,start_x_mm\n{ok.strip()},nan\n") == (
         "Error: m.csv row 1, column start_x_mm: expected a finite number (mm); got 'nan'"
     )
