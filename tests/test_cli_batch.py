@@ -319,3 +319,29 @@ def test_cli_does_not_import_dask():
     code = "import sys, magpipe.cli; print(sorted(m for m in ('dask', 'distributed') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_failures_on_the_inputs_are_remembered_others_are_retried(data, tmp_path, monkeypatch):
+    import magpipe.batch as B
+    from magpipe.errors import ModelError
+    from magpipe.manifest import read_manifest
+
+    spec = read_manifest(_manifest(data, [("a", "a", "nls")], name="one.csv"))[0]
+    out = tmp_path / "out"
+
+    def boom(exc):
+        def f(spec, d):
+            raise exc
+
+        return f
+
+    monkeypatch.setattr(B, "_estimate_and_report", boom(ModelError("model m.json does not fit\nthe log")))
+    rec = B.run_one(spec, str(out))
+    assert rec["status"] == "failed" and rec["error"] == "model m.json does not fit the log"
+    assert rec["cacheable"] and (out / "a" / "run.json").is_file()
+    assert B._up_to_date(spec, str(out))["error"] == rec["error"]  # not repeated
+
+    monkeypatch.setattr(B, "_estimate_and_report", boom(RuntimeError("worker ran out of disk")))
+    rec = B.run_one(spec, str(out))
+    assert rec["error"] == "internal error: RuntimeError: worker ran out of disk" and not rec["cacheable"]
+    assert not (out / "a" / "run.json").exists() and B._up_to_date(spec, str(out)) is None  # tried again
