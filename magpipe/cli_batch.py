@@ -38,7 +38,7 @@ def _progress(rec, done, total, failed):
     "--scheduler",
     default=None,
     metavar="ADDRESS",
-    help="Use a running dask scheduler instead, e.g. tcp://10.0.0.5:8786.",
+    help="Use a running dask scheduler instead, e.g. tcp://scheduler-host:8786.",
 )
 @click.option("--force", is_flag=True, help="Redo the runs whose outputs are up to date.")
 @click.option(
