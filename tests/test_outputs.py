@@ -96,19 +96,24 @@ def _on_pty(args):
     import pty
 
     master, slave = pty.openpty()
+    got = bytearray()
+
+    def drain():  # read while the command runs: a full pty buffer would block its writes
+        try:
+            while chunk := os.read(master, 1 << 16):
+                got.extend(chunk)
+        except OSError:  # EIO once the last writer has closed the slave side
+            pass
+
+    reader = threading.Thread(target=drain)
+    reader.start()
     try:
         p = subprocess.run(MAGPIPE + [str(a) for a in args], stdout=slave, stderr=subprocess.PIPE, text=True)
     finally:
         os.close(slave)
-    got = b""
-    os.set_blocking(master, False)
-    try:
-        while chunk := os.read(master, 1 << 16):
-            got += chunk
-    except OSError:
-        pass
-    os.close(master)
-    return p.returncode, p.stderr, got
+        reader.join()
+        os.close(master)
+    return p.returncode, p.stderr, bytes(got)
 
 
 def test_binary_to_a_terminal_is_refused(small, tmp_path):
@@ -178,7 +183,9 @@ def test_unwritable_output_folder_is_found_before_any_work(small, tmp_path):
     log, model = small
     traj = tmp_path / "t.parquet"
     assert run("estimate", log, "--model", model, "-o", traj).exit_code == 0
-    r = run("report", traj, "-o", tmp_path / "r.parquet", "--mcap", tmp_path / "r.mcap", "--json", "nodir/s.json")
+    r = run(
+        "report", traj, "-o", tmp_path / "r.parquet", "--mcap", tmp_path / "r.mcap", "--json", "nodir/s.json"
+    )
     assert r.exit_code == 1
     assert r.stderr == "Error: nodir/s.json: output folder nodir does not exist\n"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["t.parquet"]
