@@ -99,12 +99,41 @@ class FieldCalResult:
                 "outside the map"
             )
         lines.append(
-            "residual rms per channel (before -> after): "
+            "residual rms per channel (before -> after, held out): "
             + ", ".join(
-                f"{ch} {1e3 * b:.3f} -> {1e3 * inf['residual_rms_after_v'][ch]:.3f} mV"
+                f"{ch} {1e3 * b:.3f} -> {1e3 * inf['residual_rms_after_v'][ch]:.3f}, "
+                f"{1e3 * inf['holdout_rms_v'][ch]:.3f} mV"
                 for ch, b in inf["residual_rms_before_v"].items()
             )
         )
+        sc = inf.get("step_choice")
+        if sc:
+            tried = ", ".join(f"{t['step_mm']:g} mm {1e3 * t['holdout_rms_v']:.2f} mV" for t in sc["tried"])
+            ls = [v for v in sc["line_spacing_mm"].values() if v is not None]
+            lines.append(
+                f"knot spacing auto: gap {sc['gap_mm']:g} mm, line spacing "
+                + (f"{max(ls):.2f} mm" if ls else "unknown")
+                + f"; held out {tried} -> {sc['chosen_mm']:g} mm"
+            )
+        for sid, cov in inf.get("coverage", {}).items():
+            if cov["hole_cells"] or cov["map_cells_short"]:
+                lines.append(
+                    f"  sensor {sid}: {cov['hole_fraction']:.0%} of its swept area are holes "
+                    f"({cov['hole_cells']} cells of {cov['cell_mm']:g} mm); {cov['map_fraction_short']:.0%} "
+                    "of its map's cells hold too few samples (filled by the smoothing)"
+                )
+        for sid, p in inf.get("sensor_model", {}).items():
+            lines.append(
+                f"  sensor {sid}: y/x gain ratio {np.exp(-p['gain_ratio']):.5f}, axes at "
+                f"{90 - np.rad2deg(p['axis_angle']):.3f} deg, tilts {np.rad2deg(p['tilt_x']):.3f} / "
+                f"{np.rad2deg(p['tilt_y']):.3f} deg, offsets {1e3 * p['offset_x']:.2f} / "
+                f"{1e3 * p['offset_y']:.2f} mV"
+            )
+        for sid, e in inf.get("identifiability", {}).items():
+            if "advice" in e:
+                lines.append(
+                    f"  sensor {sid}: not determined: {', '.join(e['not_determined'])}; {e['advice']}"
+                )
         return "\n".join(lines)
 
 
@@ -184,13 +213,13 @@ def step_candidates(line_spacing_mm, gap_mm, extent_mm):
     """Knot spacings (mm, coarse to fine) that ``step_mm="auto"`` tries.
 
     From the gap (a field's detail at height z is about z wide: coarser knots miss it)
-    down to the run's line spacing (finer knots between the lines are fixed by the
-    smoothing alone), never finer than :data:`MAX_KNOTS` allows over the swept extent.
+    down to half the run's line spacing (finer knots between the lines would be fixed by
+    the smoothing alone), never finer than :data:`MAX_KNOTS` allows over the swept extent.
     """
     ls = np.asarray(line_spacing_mm, float)
     ls = float(np.nanmax(ls)) if np.isfinite(ls).any() else 0.0
     ext = np.asarray(extent_mm, float).reshape(-1, 2)
-    fine = max(ls, 0.25 * float(gap_mm), float(np.sqrt(np.max(np.prod(ext + 1.0, axis=1)) / MAX_KNOTS)))
+    fine = max(0.5 * ls, 0.25 * float(gap_mm), float(np.sqrt(np.max(np.prod(ext + 1.0, axis=1)) / MAX_KNOTS)))
     coarse = max(float(gap_mm), fine)
     out = [s for s in STEP_LADDER if fine * 0.999 <= s <= coarse * 1.2]
     if not out:
@@ -427,6 +456,89 @@ def _solve(sensor_nes, weights, penalty, smooth, folds, n_coef, x0=None):
     return x
 
 
+def _coverage(sensors, counts, masks, origin, c0, step, w, h, min_count):
+    """Per sensor: the holes of its swept area and of its map (cells short of samples)."""
+    out = {}
+    for si, s in enumerate(sensors):
+        i, j = (np.round(origin[si] / step).astype(np.int64) - c0[si]).tolist()
+        inside = counts[si][i : i + w, j : j + h]
+        swept = counts[si] > 0
+        # the swept area's holes: cells without samples inside the rows and columns it reaches
+        rows = np.maximum.accumulate(swept, 1) & np.maximum.accumulate(swept[:, ::-1], 1)[:, ::-1]
+        cols = np.maximum.accumulate(swept, 0) & np.maximum.accumulate(swept[::-1], 0)[::-1]
+        within = rows & cols
+        holes = within & ~masks[si]
+        out[s.id] = {
+            "swept_cells": int(within.sum()),
+            "hole_cells": int(holes.sum()),
+            "hole_fraction": float(holes.sum() / max(int(within.sum()), 1)),
+            "map_cells_short": int((inside < min_count).sum()),
+            "map_fraction_short": float((inside < min_count).mean()),
+            "cell_mm": float(step),
+        }
+    return out
+
+
+def _identifiability(sensors, th_within, fitted, fit_position):
+    """Per sensor: what the run determines beside the maps, what it cannot, and why."""
+    out = {}
+    for si, s in enumerate(sensors):
+        two = "x" in s.axes and "y" in s.axes
+        never = ["common gain and in-plane rotation of its axes (the maps take them)"]
+        if not fit_position:
+            never.append("position error (not fitted: with rotation the tilts take part of it)")
+        entry = {"theta_within_cell_deg": float(np.rad2deg(th_within[si])), "not_determined": never}
+        if two and fitted[si]:
+            entry["fitted"] = ["offsets", "x/y gain ratio", "angle between the axes", "tilts out of plane"]
+            entry["fitted"] += ["position error"] if fit_position else []
+        elif two:
+            entry["fitted"] = []
+            entry["not_determined"] = [
+                "offsets apart from the maps",
+                "x/y gain ratio",
+                "angle between the axes",
+                "tilts out of plane",
+            ] + never
+            entry["advice"] = (
+                f"the run turns by {np.rad2deg(th_within[si]):.2g} deg rms within a map cell (fewer than "
+                f"{np.rad2deg(GAIN_MIN_THETA_RAD):g}): its maps hold at this heading only; calibrate on a "
+                "run that turns by +-5 deg while it sweeps (every point seen at several headings) to "
+                "determine them"
+            )
+        out[s.id] = entry
+    return out
+
+
+def _choose_smooth(nes_s, wts, pen, n_coef, smooth, x0=None):
+    """(smoothing, coefficients on the training rows, the candidates' held-out residuals or
+    None): ``smooth`` as given, or for ``auto`` the candidate with the least held-out residual."""
+    if smooth != "auto":
+        return smooth, _solve(nes_s, wts, pen, smooth, (0,), n_coef, x0=x0), None
+    n_ho = sum(ne.count[1] for ne in nes_s)
+
+    def held_out(cand, x0):
+        c = _solve(nes_s, wts, pen, cand, (0,), n_coef, x0=x0)
+        ss = sum(wt * ne.ss(c, (1,)) for ne, wt in zip(nes_s, wts, strict=True))
+        return float(np.sqrt(ss / max(n_ho, 1) / np.mean(wts))), c
+
+    trial = {}
+    c = x0
+    for cand in sorted(SMOOTH_CANDIDATES, reverse=True):  # smooth to rough: warm starts
+        trial[cand] = held_out(cand, c)
+        c = trial[cand][1]
+    # the best at an end of the range: carry on past it, a decade at a time
+    while True:
+        best = min(trial, key=lambda k: trial[k][0])
+        s_lo, s_hi = min(trial), max(trial)
+        if best == s_lo and s_lo / 10 >= SMOOTH_RANGE[0]:
+            trial[s_lo / 10] = held_out(s_lo / 10, trial[s_lo][1])
+        elif best == s_hi and s_hi * 10 <= SMOOTH_RANGE[1]:
+            trial[s_hi * 10] = held_out(s_hi * 10, trial[s_hi][1])
+        else:
+            break
+    return best, trial[best][1], [{"smooth": k, "holdout_rms_v": trial[k][0]} for k in sorted(trial)]
+
+
 def fit_field_map(
     source,
     model,
@@ -437,6 +549,7 @@ def fit_field_map(
     path=None,
     model_path=None,
     fit_gain=True,
+    fit_position=False,
 ):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
@@ -447,8 +560,7 @@ def fit_field_map(
         whose ``z_mm`` is another gap than the model's moves the model there first
         (:meth:`FieldModel.with_gap`): the maps hold at the log's gap
     step_mm : float or ``"auto"``: the spline's knot spacing, mm.  ``auto`` tries the steps of
-        :data:`STEP_LADDER` from the run's line spacing (the median distance from a sensor's
-        track to its nearest other pass; finer knots between the lines are not determined)
+        :data:`STEP_LADDER` from half the run's line spacing (see :func:`step_candidates`)
         up to the gap (the field's finest detail is about the gap wide), coarse to fine
         while the held-out residual falls, and keeps the one with the smallest
     smooth : float or ``"auto"``: curvature weight relative to the mean data weight per
@@ -533,6 +645,7 @@ def fit_field_map(
         path=path,
         model_path=model_path,
         fit_gain=fit_gain,
+        fit_position=fit_position,
         lo=lo,
         hi=hi,
         n_rows=n_rows,
@@ -543,8 +656,8 @@ def fit_field_map(
         cands = step_candidates(spacing, base.gap_mm, hi - lo)
         tried, res = [], None
         for st in cands:  # coarse to fine: stop once a finer step no longer helps
-            try:
-                r = _fit_at(source, base, st, **common)
+            try:  # the step on the maps alone; the sensor model once, at the chosen step
+                r = _fit_at(source, base, st, **{**common, "physical": False})
             except ModelError:  # too fine for the run's coverage
                 break
             tried.append({"step_mm": st, "holdout_rms_v": r.info["holdout_score_v"]})
@@ -561,6 +674,8 @@ def fit_field_map(
                 "sparse for a field map; pass --map-step-mm",
                 path=path,
             )
+        if res.info.get("physical_possible"):
+            res = _fit_at(source, base, res.info["step_mm"], **common)
         res.info["step_choice"] = {
             "mode": "auto",
             "line_spacing_mm": {
@@ -572,12 +687,28 @@ def fit_field_map(
             "tried": tried,
             "chosen_mm": float(res.info["step_mm"]),
         }
+    res.info.pop("physical_possible", None)
     if gap_note is not None:
         res.info["gap_moved"] = gap_note
     return res
 
 
-def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain, lo, hi, n_rows):
+def _fit_at(
+    source,
+    base,
+    step,
+    *,
+    smooth,
+    min_count,
+    path,
+    model_path,
+    fit_gain,
+    lo,
+    hi,
+    n_rows,
+    fit_position=False,
+    physical=True,
+):
     """The maps at one knot spacing (passes 2 and 3 and the solve): a FieldCalResult."""
     from .estimate import model_fingerprint
 
@@ -686,35 +817,9 @@ def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain
 
             pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
         wts = weights[col : col + n_ax]
-        if smooth == "auto":
-            n_ho = sum(ne.count[1] for ne in nes[si])
-            trial = {}
-
-            def held_out(cand, x0, nes_s=nes[si], wts=wts, pen=pen, n_coef=n_coef, n_ho=n_ho):
-                c = _solve(nes_s, wts, pen, cand, (0,), n_coef, x0=x0)
-                ss = sum(wt * ne.ss(c, (1,)) for ne, wt in zip(nes_s, wts, strict=True))
-                return float(np.sqrt(ss / max(n_ho, 1) / np.mean(wts))), c
-
-            c = None
-            for cand in sorted(SMOOTH_CANDIDATES, reverse=True):  # smooth to rough: warm starts
-                trial[cand] = held_out(cand, c)
-                c = trial[cand][1]
-            # the best at an end of the range: carry on past it, a decade at a time
-            while True:
-                best = min(trial, key=lambda k: trial[k][0])
-                s_lo, s_hi = min(trial), max(trial)
-                if best == s_lo and s_lo / 10 >= SMOOTH_RANGE[0]:
-                    trial[s_lo / 10] = held_out(s_lo / 10, trial[s_lo][1])
-                elif best == s_hi and s_hi * 10 <= SMOOTH_RANGE[1]:
-                    trial[s_hi * 10] = held_out(s_hi * 10, trial[s_hi][1])
-                else:
-                    break
-            tried[s.id] = [{"smooth": k, "holdout_rms_v": trial[k][0]} for k in sorted(trial)]
-            chosen[s.id] = best
-            c_tr = trial[best][1]
-        else:
-            chosen[s.id] = smooth
-            c_tr = _solve(nes[si], wts, pen, smooth, (0,), n_coef)
+        chosen[s.id], c_tr, trial = _choose_smooth(nes[si], wts, pen, n_coef, smooth)
+        if trial is not None:
+            tried[s.id] = trial
         c = _solve(nes[si], wts, pen, chosen[s.id], (0, 1), n_coef, x0=c_tr)
         for ai in range(n_ax):
             ne = nes[si][ai]
@@ -731,6 +836,41 @@ def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain
             coef[si, j] = grid[:, :, ci]
         col += n_ax
 
+    # the physical sensor model where the run turns enough to determine it
+    phys = [si for si, s in enumerate(sensors) if two_axis[si] and tuple(s.axes) == ("x", "y")]
+    offset = np.array(base.offset_v, float)
+    axis_rad = np.zeros((len(lay.channels), 2))
+    sensor_off = np.zeros((n_s, 2))
+    sensor_params = {}
+    if phys and physical:
+        coef, models, nes_p, sols, history = _physical(
+            source,
+            base,
+            step,
+            origin,
+            shape,
+            coef,
+            chosen,
+            weights,
+            phys,
+            path,
+            smooth == "auto",
+            fit_position,
+        )
+        for si in phys:
+            cx0 = lay.channels.index(f"{sensors[si].id}_x")
+            c_tr, sol = sols[si]
+            sm = models[si]
+            for ai in range(2):
+                o, g, delta, tau, _ = sm.channel(ai)
+                offset[cx0 + ai], gain[cx0 + ai] = o, g
+                axis_rad[cx0 + ai] = delta, tau
+                ne = nes_p[si][ai]
+                after_ss[cx0 + ai] = ne.ss(sol)
+                holdout_rms[lay.channels[cx0 + ai]] = float(np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
+            sensor_off[si] = sm.p[6:8]
+            names = _PARAMS if fit_position else _PARAMS[:6]
+            sensor_params[sensors[si].id] = dict(zip(names, map(float, sm.p), strict=False))
     rms_before = np.sqrt(before_ss / np.maximum(before_n, 1))
     rms_after = np.sqrt(after_ss / np.maximum(before_n, 1))
     ch = lay.channels
@@ -764,7 +904,10 @@ def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain
         "gain_fitted": {s.id: bool(two_axis[si]) for si, s in enumerate(sensors)},
         "samples_in_map": {s.id: int(used[si]) for si, s in enumerate(sensors)},
         "outside_samples": {s.id: int(outside[si]) for si, s in enumerate(sensors)},
+        "coverage": _coverage(sensors, counts, masks, origin, c0, step, w, h, int(min_count)),
+        "identifiability": _identifiability(sensors, th_within, two_axis, fit_position),
     }
+    info["physical_possible"] = bool(phys) and not physical
     info["holdout_score_v"] = float(np.sqrt(np.mean([v**2 for v in holdout_rms.values()])))
     pad = taper_knots(step)
     info["margin_knots"] = pad
@@ -778,10 +921,197 @@ def _fit_at(source, base, step, *, smooth, min_count, path, model_path, fit_gain
     held = np.array([holdout_rms.get(c, np.nan) for c in ch])
     noise = np.where(before_n > 0, np.fmax(np.maximum(rms_after, 1e-9), held), base.noise_v)
     fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
+    extra = {}
+    if sensor_params:
+        info["sensor_model"] = sensor_params
+        extra = {"axis_rad": axis_rad, "offset_v": offset}
+        if fit_position:
+            extra["sensor_offset_mm"] = sensor_off
     new = replace(
-        base, residual_map=rmap, noise_v=noise, fit_info=fit_info, gain=gain if any(two_axis) else None
+        base,
+        residual_map=rmap,
+        noise_v=noise,
+        fit_info=fit_info,
+        gain=gain if any(two_axis) else None,
+        **extra,
     )
     return FieldCalResult(new, info)
+
+
+PHYS_ITER = 4  # Gauss-Newton passes of the sensor model with the maps
+_PARAMS = ("offset_x", "offset_y", "gain_ratio", "axis_angle", "tilt_x", "tilt_y", "position_x", "position_y")
+
+
+def _design_w(px, py, origin, step, shape, factors, extra):
+    """Sparse rows (n, Gx*Gy*len(factors) + P): the map's coefficients (component ci scaled
+    by ``factors[ci]`` (n,)) and ``extra`` (n, P) dense columns, to the reading."""
+    import scipy.sparse as sp
+
+    iu, iv, u, v, _ = _cells(px, py, origin, step, shape)
+    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    n, n_comp = len(px), len(factors)
+    w16 = (wu[:, :, None] * wv[:, None, :]).reshape(n, 16)
+    a = np.repeat(np.arange(4), 4)
+    b = np.tile(np.arange(4), 4)
+    node = (iu[:, None] + a) * shape[1] + (iv[:, None] + b)
+    n_map = shape[0] * shape[1] * n_comp
+    data = [w16 * f[:, None] for f in factors] + [extra]
+    cols = [node * n_comp + ci for ci in range(n_comp)] + [
+        np.broadcast_to(n_map + np.arange(extra.shape[1]), extra.shape)
+    ]
+    data = np.concatenate(data, axis=1)
+    cols = np.concatenate(cols, axis=1)
+    rows = np.repeat(np.arange(n), data.shape[1])
+    return sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(n, n_map + extra.shape[1]))
+
+
+def _axis_derivs(axis, delta, tau):
+    """u, du/d(delta), du/d(tau) (3,) of an in-plane axis (see magpipe.field.sensor_axes)."""
+    phi = (0.0 if axis == "x" else np.pi / 2) + delta
+    ct, st, cp, sp_ = np.cos(tau), np.sin(tau), np.cos(phi), np.sin(phi)
+    return (
+        np.array([ct * cp, ct * sp_, st]),
+        np.array([-ct * sp_, ct * cp, 0.0]),
+        np.array([-st * cp, -st * sp_, ct]),
+    )
+
+
+def _body(v, c, s):
+    """World vectors (n, 3) in the platen frame at headings with cos c, sin s (n,)."""
+    return np.column_stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]])
+
+
+class _SensorModel:
+    """The physical parameters of one two-axis sensor (channels x then y): offsets, the
+    gain ratio rho (ln g_x = rho / 2, ln g_y = -rho / 2), the axes' angle nu (delta_x = nu / 2,
+    delta_y = -nu / 2), tilts and the position error (body frame, mm)."""
+
+    def __init__(self, offsets):
+        self.p = np.zeros(len(_PARAMS))
+        self.p[0:2] = offsets
+
+    def channel(self, ai):
+        sgn = 1.0 if ai == 0 else -1.0
+        g = np.exp(sgn * self.p[2] / 2)
+        return self.p[ai], g, sgn * self.p[3] / 2, self.p[4 + ai], sgn
+
+
+def _world(base, si, cz, qx, qy, rm):
+    """World field (n, 3) of the base model (z by Laplace) plus the current map at world points."""
+    from .field.basis import basis_matrix
+
+    phi = basis_matrix(base.terms, 2 * np.pi / base.pitch_mm, qx, qy)
+    f = np.column_stack([phi @ base.coef[si, 0], phi @ base.coef[si, 1], phi @ cz])
+    if rm is not None:
+        f[:, :2] += residual_field_v(rm, si, qx, qy)[0][:, :2]
+    return f
+
+
+def _physical(
+    source,
+    base,
+    step,
+    origin,
+    shape,
+    coef0,
+    smooth,
+    weights,
+    phys,
+    path,
+    auto_smooth=True,
+    fit_position=False,
+):
+    """Gauss-Newton of each two-axis sensor's physical model (``phys``: sensor indices)
+    together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
+    the last pass, the last pass's solutions on the training rows)."""
+    import scipy.sparse as sp
+
+    from .field.sensor_axes import laplace_z
+
+    lay = base.layout
+    sensors = lay.sensors
+    k = 2 * np.pi / base.pitch_mm
+    ch0 = np.cumsum([0] + [len(s.axes) for s in sensors])
+    cz = {si: laplace_z(base.terms, base.coef[si, 0], base.coef[si, 1], k) for si in phys}
+    models = {si: _SensorModel(base.offset_v[ch0[si] : ch0[si] + 2]) for si in phys}
+    coef = coef0.copy()
+    n_map = shape[0] * shape[1] * 2
+    hstep = 1e-3
+    history = []
+    for it in range(PHYS_ITER):
+        rm = ResidualMap(step, origin, coef, {})
+        nes = {si: [_Normal(), _Normal()] for si in phys}
+        row0 = 0
+        for lg in _batches(source):
+            poses, ok = _poses(lg, path)
+            idx = np.arange(row0, row0 + len(lg))
+            row0 += len(lg)
+            poses, idx, readings = poses[ok], idx[ok], lg.readings_v[ok]
+            if not len(poses):
+                continue
+            held = idx % _HOLDOUT == 2
+            c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+            for si in phys:
+                sm, sen = models[si], sensors[si]
+                q = sensor_world_xy(poses, sen.x_mm + sm.p[6], sen.y_mm + sm.p[7])
+                *_, inside = _cells(q[:, 0], q[:, 1], origin[si], step, shape)
+                w = _world(base, si, cz[si], q[:, 0], q[:, 1], rm)
+                wf = _world(base, si, cz[si], q[:, 0], q[:, 1], None)
+                dwx = (
+                    _world(base, si, cz[si], q[:, 0] + hstep, q[:, 1], rm)
+                    - _world(base, si, cz[si], q[:, 0] - hstep, q[:, 1], rm)
+                ) / (2 * hstep)
+                dwy = (
+                    _world(base, si, cz[si], q[:, 0], q[:, 1] + hstep, rm)
+                    - _world(base, si, cz[si], q[:, 0], q[:, 1] - hstep, rm)
+                ) / (2 * hstep)
+
+                b, bf, bdx, bdy = (_body(v, c, s_) for v in (w, wf, dwx, dwy))
+                for ai, axis in enumerate(sen.axes[:2]):
+                    o, g, delta, tau, sgn = sm.channel(ai)
+                    u, ud, ut = _axis_derivs(axis, delta, tau)
+                    gu = g * u
+                    hb = b @ gu
+                    y = readings[:, ch0[si] + ai] - o - bf @ gu
+                    dhx, dhy = bdx @ gu, bdy @ gu
+                    extra = np.zeros((len(y), len(_PARAMS)))
+                    extra[:, ai] = 1.0
+                    extra[:, 2] = sgn * 0.5 * hb
+                    extra[:, 3] = sgn * 0.5 * g * (b @ ud)
+                    extra[:, 4 + ai] = g * (b @ ut)
+                    if fit_position:
+                        extra[:, 6] = dhx * c + dhy * s_
+                        extra[:, 7] = -dhx * s_ + dhy * c
+                    fx = gu[0] * c - gu[1] * s_
+                    fy = gu[0] * s_ + gu[1] * c
+                    for fold in (0, 1):
+                        sel = inside & np.isfinite(y) & (held == bool(fold))
+                        if sel.any():
+                            a = _design_w(
+                                q[sel, 0], q[sel, 1], origin[si], step, shape, [fx[sel], fy[sel]], extra[sel]
+                            )
+                            nes[si][ai].add(a, y[sel], fold)
+        sols = {}
+        for si in phys:
+            fixed = np.zeros(len(_PARAMS))
+            fixed[6:] = 0.0 if fit_position else 1.0  # held at zero where not fitted
+            pen = sp.block_diag([_penalty(shape[0], shape[1], 2), sp.diags(fixed)]).tocsc()
+            wts = weights[ch0[si] : ch0[si] + 2]
+            n_coef = n_map + len(_PARAMS)
+            x0 = np.concatenate(
+                [np.stack([coef[si, 0], coef[si, 1]], axis=-1).ravel(), np.zeros(len(_PARAMS))]
+            )
+            if auto_smooth and it == PHYS_ITER - 1:  # the smoothing again, with the sensor model
+                smooth[sensors[si].id], c_tr, _ = _choose_smooth(nes[si], wts, pen, n_coef, "auto", x0)
+            else:
+                c_tr = x0
+            sol = _solve(nes[si], wts, pen, smooth[sensors[si].id], (0, 1), n_coef, x0=c_tr)
+            sols[si] = (c_tr, sol)
+            grid = sol[:n_map].reshape(shape[0], shape[1], 2)
+            coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
+            models[si].p = models[si].p + sol[n_map:]
+        history.append({sensors[si].id: models[si].p.tolist() for si in phys})
+    return coef, models, nes, sols, history
 
 
 def calibrate_field(

@@ -153,7 +153,8 @@ def test_map_info_and_noise(runs):
 def test_map_is_not_extrapolated(runs):
     """Beyond its mapped area a sensor gets the plain Fourier field (and the outside flag)."""
     base, mapped = runs["model"], runs["mapped"].model
-    base = replace(base, gain=mapped.gain)  # the fitted x/y gain ratios hold everywhere
+    # the fitted head (gains, axes, offsets) holds everywhere
+    base = replace(base, gain=mapped.gain, axis_rad=mapped.axis_rad, offset_v=mapped.offset_v)
     far = np.array([[400.0, -300.0, 0.0], [50.0, 50.0, 0.0]])
     h0, _ = base.predict(*far.T)
     h1, _ = mapped.predict(*far.T)

@@ -90,11 +90,10 @@ def _build(th, sensor_xy, terms, coef, ch_sensor, ch_axis, k, hmax, gain, hw):
     s = np.sin(th)
     for ci in range(n_ch):
         si = ch_sensor[ci]
-        ax = ch_axis[ci]
-        g = gain[ci]
-        w0 = g * c if ax == 0 else (-g * s if ax == 1 else 0.0)
-        w1 = g * s if ax == 0 else (g * c if ax == 1 else 0.0)
-        w2 = g if ax == 2 else 0.0
+        # the channel's mix of its sensor's world components (gain times axis, see kernels)
+        w0 = gain[ci, 0] * c - gain[ci, 1] * s
+        w1 = gain[ci, 0] * s + gain[ci, 1] * c
+        w2 = gain[ci, 2]
         dx = sensor_xy[si, 0]
         dy = sensor_xy[si, 1]
         ox = c * dx - s * dy

@@ -15,12 +15,12 @@ flattened L x Lp matrix C with ``F = f_x^T C f_y`` (regular loops, no index per 
 padded with zeros to Lp, a multiple of 4, so that they vectorize without a remainder).  A channel
 reads the body-frame component of its sensor's field, times its gain, plus an offset::
 
-    x axis:  off + g (cos(theta) F_x + sin(theta) F_y)
-    y axis:  off + g (-sin(theta) F_x + cos(theta) F_y)
-    z axis:  off + g F_z
+    off + g u . (cos(theta) F_x + sin(theta) F_y, -sin(theta) F_x + cos(theta) F_y, F_z)
 
-(``g`` is 1 unless a field-map calibration found the two axes of a sensor differ in gain:
-that makes the readings depend on theta in a way no world-frame field can.)
+``gain[c] = g u`` (C, 3) is the channel's gain times its sensing axis ``u`` in the platen
+frame (:mod:`magpipe.field.sensor_axes`): ``(1, 0, 0)``, ``(0, 1, 0)``, ``(0, 0, 1)`` for
+nominal x, y, z axes unless a field-map calibration fitted the head's gains and axis
+errors, which make the readings depend on theta in a way no world-frame field can.
 
 An optional residual map per sensor and component (a uniform cubic B-spline over
 world X, Y) adds to ``F_sj`` where it is defined (calibrated field models); ``outside`` flags
@@ -135,15 +135,18 @@ def _field(
             ws[6, si, 5] = oy
             ws[3, si, 0] = -oy
             ws[3, si, 1] = ox
-            # world components this sensor needs: x/y channels mix Fx, Fy; z reads Fz
+            # world components this sensor's channels read: an in-plane share mixes Fx, Fy;
+            # a vertical share (a z axis, or a tilted in-plane one) reads Fz
             j0 = 3
             j1 = -1
             for ci in range(ch_sensor.shape[0]):
                 if ch_sensor[ci] == si:
-                    lo = 0 if ch_axis[ci] < 2 else 2
-                    hi = 1 if ch_axis[ci] < 2 else 2
-                    j0 = min(j0, lo)
-                    j1 = max(j1, hi)
+                    if gain[ci, 0] != 0.0 or gain[ci, 1] != 0.0:
+                        j0 = min(j0, 0)
+                        j1 = max(j1, 1)
+                    if gain[ci, 2] != 0.0:
+                        j0 = min(j0, 2)
+                        j1 = 2
             ws[6, si, 6] = j0
             ws[6, si, 7] = j1
     c = ws[7, 0, 2]
@@ -336,31 +339,25 @@ def _field(
                         ws[2, si, j] += ay / map_step
     for ci in range(ch_sensor.shape[0]):
         si = ch_sensor[ci]
-        ax = ch_axis[ci]
-        if ax == 0:
-            hv = c * ws[0, si, 0] + s * ws[0, si, 1]
-        elif ax == 1:
-            hv = -s * ws[0, si, 0] + c * ws[0, si, 1]
-        else:
-            hv = ws[0, si, 2]
-        g = gain[ci]
-        h_out[ci] = offset[ci] + g * hv
+        # the channel's gain times its sensing axis in the platen frame: (gx, gy, gz)
+        gx = gain[ci, 0]
+        gy = gain[ci, 1]
+        gz = gain[ci, 2]
+        # the reading's share of the world components: gx (c, s) + gy (-s, c) in-plane, gz Fz
+        wx = gx * c - gy * s
+        wy = gx * s + gy * c
+        h_out[ci] = offset[ci] + wx * ws[0, si, 0] + wy * ws[0, si, 1] + gz * ws[0, si, 2]
         if not want_jac:
             continue
         gth_x = ws[1, si, 0] * ws[3, si, 0] + ws[2, si, 0] * ws[3, si, 1]
         gth_y = ws[1, si, 1] * ws[3, si, 0] + ws[2, si, 1] * ws[3, si, 1]
-        if ax == 0:
-            jac_out[ci, 0] = g * (c * ws[1, si, 0] + s * ws[1, si, 1])
-            jac_out[ci, 1] = g * (c * ws[2, si, 0] + s * ws[2, si, 1])
-            jac_out[ci, 2] = g * (-s * ws[0, si, 0] + c * ws[0, si, 1] + c * gth_x + s * gth_y)
-        elif ax == 1:
-            jac_out[ci, 0] = g * (-s * ws[1, si, 0] + c * ws[1, si, 1])
-            jac_out[ci, 1] = g * (-s * ws[2, si, 0] + c * ws[2, si, 1])
-            jac_out[ci, 2] = g * (-c * ws[0, si, 0] - s * ws[0, si, 1] - s * gth_x + c * gth_y)
-        else:
-            jac_out[ci, 0] = g * ws[1, si, 2]
-            jac_out[ci, 1] = g * ws[2, si, 2]
-            jac_out[ci, 2] = g * (ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1])
+        gth_z = ws[1, si, 2] * ws[3, si, 0] + ws[2, si, 2] * ws[3, si, 1]
+        jac_out[ci, 0] = wx * ws[1, si, 0] + wy * ws[1, si, 1] + gz * ws[1, si, 2]
+        jac_out[ci, 1] = wx * ws[2, si, 0] + wy * ws[2, si, 1] + gz * ws[2, si, 2]
+        # d(w)/d(theta) = (-wy, wx): the axis turns with the platen
+        jac_out[ci, 2] = (
+            -wy * ws[0, si, 0] + wx * ws[0, si, 1] + wx * gth_x + wy * gth_y + gz * gth_z
+        )
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)

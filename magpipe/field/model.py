@@ -64,7 +64,7 @@ class ModelArrays(NamedTuple):
     map_origin: np.ndarray  # (S, 2) mm
     map_step: float  # mm
     map_shape: np.ndarray  # (S, 2) int64, the fitted grid (map_coef's, less a taper band a side)
-    gain: np.ndarray  # (C,) relative channel gains (1 unless calibrated)
+    gain: np.ndarray  # (C, 3) channel gain times sensing axis (magpipe.field.sensor_axes)
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,12 @@ class FieldModel:
     gain : ndarray, shape (C,), or None
         Relative gain of each channel (None: all 1); field-map calibration sets the
         ratio of a two-axis sensor's x and y gains.
+    axis_rad : ndarray, shape (C, 2), or None
+        In-plane error and tilt of each channel's sensing axis (None: nominal axes); see
+        :mod:`magpipe.field.sensor_axes`.  A tilted in-plane axis reads the vertical field,
+        taken from the in-plane coefficients by Laplace's equation.
+    sensor_offset_mm : ndarray, shape (S, 2), or None
+        Each sensor's position error in the platen frame (added to the layout's).
     """
 
     layout: Layout
@@ -113,6 +119,8 @@ class FieldModel:
     fit_info: dict = field(default_factory=dict)
     residual_map: ResidualMap | None = None
     gain: np.ndarray | None = None
+    axis_rad: np.ndarray | None = None
+    sensor_offset_mm: np.ndarray | None = None
 
     @property
     def terms(self):
@@ -152,11 +160,22 @@ class FieldModel:
             # the fitted grid inside the taper band (see magpipe.fieldmap): flagged outside it
             pad = int(rm.info.get("margin_knots", 0))
             shape = np.tile(np.array(mc.shape[2:], dtype=np.int64) - 2 * pad, (n_s, 1))
+        from .sensor_axes import channel_vectors, laplace_z
+
         terms, coef = self.terms, self.coef
+        gmat = channel_vectors(lay, self.gain, self.axis_rad)
+        sxy = np.array([[s.x_mm, s.y_mm] for s in lay.sensors], dtype=np.float64)
+        if self.sensor_offset_mm is not None:
+            sxy = sxy + np.asarray(self.sensor_offset_mm, float)
+        for si, s in enumerate(lay.sensors):  # tilted in-plane axes read Fz: from Laplace
+            chans = np.asarray(lay.channel_sensor) == si
+            if "z" not in s.axes and np.any(gmat[chans, 2] != 0.0):
+                coef = coef.copy() if coef is self.coef else coef
+                coef[si, 2] = laplace_z(terms, coef[si, 0], coef[si, 1], 2.0 * np.pi / lay.pitch_mm)
         if self.basis == "full":
             terms, coef = _dense_form(terms, coef, self.harmonics)
         return ModelArrays(
-            sensor_xy=np.array([[s.x_mm, s.y_mm] for s in lay.sensors], dtype=np.float64),
+            sensor_xy=sxy,
             terms=terms,
             coef=np.ascontiguousarray(coef, dtype=np.float64),
             offset=np.ascontiguousarray(self.offset_v, dtype=np.float64),
@@ -168,9 +187,7 @@ class FieldModel:
             map_origin=mo,
             map_step=step,
             map_shape=shape,
-            gain=np.ones(len(lay.channels))
-            if self.gain is None
-            else np.ascontiguousarray(self.gain, dtype=np.float64),
+            gain=np.ascontiguousarray(gmat, dtype=np.float64),
         )
 
     def predict(self, x_mm, y_mm, theta_rad=0.0):
@@ -237,6 +254,11 @@ class FieldModel:
         }
         if self.gain is not None and np.any(np.asarray(self.gain) != 1.0):
             doc["gain"] = dict(zip(lay.channels, np.asarray(self.gain, float).tolist(), strict=True))
+        if self.axis_rad is not None:
+            doc["axis_rad"] = dict(zip(lay.channels, np.asarray(self.axis_rad, float).tolist(), strict=True))
+        if self.sensor_offset_mm is not None:
+            off = np.asarray(self.sensor_offset_mm, float)
+            doc["sensor_offset_mm"] = {s.id: off[si].tolist() for si, s in enumerate(lay.sensors)}
         if self.residual_map is not None:
             rm = self.residual_map
             doc["residual_map"] = {
@@ -298,6 +320,8 @@ class FieldModel:
             fit_info=doc.get("fit", {}),
             residual_map=rmap,
             gain=_per_channel(doc, "gain", lay, path) if "gain" in doc else None,
+            axis_rad=_per_item(doc, "axis_rad", lay.channels, path),
+            sensor_offset_mm=_per_item(doc, "sensor_offset_mm", [s.id for s in lay.sensors], path),
         )
 
 
@@ -340,6 +364,22 @@ def _world_components(axes):
     for a in axes:
         comps |= {0, 1} if a in ("x", "y") else {2}
     return sorted(comps)
+
+
+def _per_item(doc, key, names, path):
+    """(len(names), 2) pairs of numbers under doc[key] by name, or None without the key."""
+    if key not in doc:
+        return None
+    vals = doc[key]
+    out = np.zeros((len(names), 2))
+    for i, n in enumerate(names):
+        v = vals.get(n)
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)):
+            raise FormatError(f"{key}.{n}: expected two numbers; got {v!r}", path=path)
+        out[i] = v
+    if not np.all(np.isfinite(out)):
+        raise FormatError(f"{key}: numbers must be finite", path=path)
+    return out
 
 
 def _per_channel(doc, key, lay, path):
