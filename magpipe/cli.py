@@ -188,7 +188,7 @@ def ingest(raw, layout, output, maps, time_col, time_unit, scale):
     "--trajectory",
     default="zigzag",
     show_default=True,
-    help="zigzag, steps, circle, fast, rotation, raster, standstill, or a CSV/Parquet "
+    help="zigzag, steps, circle, fast, sweeps, rotation, raster, standstill, or a CSV/Parquet "
     "of t_s, x_mm, y_mm[, theta_rad].",
 )
 @click.option("--rate", "rate_hz", default=800.0, type=POSITIVE, show_default=True, help="Sampling rate, Hz.")

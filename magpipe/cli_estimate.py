@@ -241,14 +241,33 @@ def _reacquire_warning(res, dof):
     show_default=True,
     help="A jump at least this large (rad, up to pi) is counted as ambiguous.",
 )
+@click.option(
+    "--model",
+    "model_path",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Model JSON whose symmetry lattice wrapped x_mm, y_mm repeat on (a crossed matrix: "
+    "every (p/2, p/2)); default the file's own, else every pitch.",
+)
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Parquet to write.")
-def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, output):
+def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, model_path, output):
     """Count whole pitches crossed in a trajectory of within-pitch phases or positions."""
     from .atomic import check_outputs
     from .unwrap import unwrap as run
 
     check_outputs({output: ".parquet"})
+    lattice = None
+    if model_path is not None:
+        from .field.model import load_model
+
+        lattice = load_model(model_path).lattice().basis_mm
     res = run(
-        traj, output, pitch_mm=pitch_mm, zero_x_mm=zero_x_mm, zero_y_mm=zero_y_mm, ambiguous_rad=ambiguous_rad
+        traj,
+        output,
+        pitch_mm=pitch_mm,
+        zero_x_mm=zero_x_mm,
+        zero_y_mm=zero_y_mm,
+        ambiguous_rad=ambiguous_rad,
+        lattice_mm=lattice,
     )
     _say(res.summary())

@@ -71,6 +71,7 @@ class EstimateResult:
     events: dict
     rejected: dict
     warnings: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
 
     @property
     def samples_per_s(self):
@@ -88,11 +89,20 @@ class EstimateResult:
             lines.append(f"events: {ev}")
         if rej:
             lines.append(f"rejected readings: {rej}")
+        lines += [f"note: {n}" for n in self.notes]
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
 
 
-EVENT_NAMES = ("reacquired", "ambiguous", "lost_lock", "predicted", "outside_map", "invalid")
+EVENT_NAMES = (
+    "reacquired",
+    "ambiguous",
+    "lost_lock",
+    "predicted",
+    "outside_map",
+    "invalid",
+    "period_uncertain",
+)
 
 
 def check_model_fits_log(model, layout, log_path="<log>", model_path="<model>"):
@@ -135,7 +145,7 @@ def _prepare(model, solver_name, settings, noise_v, gap_mm):
         model = model.with_gap(gap_mm)
     if noise_v is not None:
         model = model.with_noise(noise_v)
-    st = settings.as_array(model.layout)
+    st = settings.as_array(model.layout, model.lattice().basis_mm)
     if settings.max_iter == SolverSettings.max_iter and solver_name == "glsdc":
         st[C.S_MAX_ITER] = 200  # alpha = 0.2 needs tens of iterations from a cold start
     inv_var = 1.0 / np.asarray(model.noise_v, float) ** 2
@@ -186,22 +196,42 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
     rejected = np.zeros(len(lay.channels), dtype=np.int64)
     events = np.zeros(C.N_EVENTS, dtype=np.int64)
     screen = StuckScreen(lay.channels)
+    gaps = _GapCount()
+    first_unc = None
     n = n_valid = 0
     t0 = time.perf_counter()
     for lg in batches:
         t = np.ascontiguousarray(lg.t_s, dtype=np.float64)
+        gaps.add(t)
         readings = np.ascontiguousarray(screen.apply(t, lg.readings_v), dtype=np.float64)
         out = np.empty((len(t), C.N_OUT), order="F")  # columns contiguous for the outputs
         carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
         cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm, settings.estimate_amplitude)
         if caltable is not None:
             cols = caltable.apply_columns(cols)
+        if first_unc is None and events[C.E_UNCERTAIN]:
+            k = np.flatnonzero(cols["flags"] & C.F_PERIOD_UNCERTAIN)
+            first_unc = float(t[k[0]]) if k.size else None
         n += len(t)
         n_valid += int(cols["valid"].sum())
         sink(cols)
         if progress is not None:
             progress(len(t), total)
     elapsed = time.perf_counter() - t0
+    sym = model.lattice()
+    warnings = screen.warnings() + gaps.warnings()
+    ev = dict(zip(EVENT_NAMES, map(int, events), strict=True))
+    if ev["period_uncertain"]:
+        warnings.append(
+            f"the motion could not bridge a gap in the readings (at t = {first_unc:.6g} s): "
+            f"look-alike poses lie {sym.lookalike_mm:.3g} mm apart, so the period count from "
+            "there on may be off (flags bit 16)"
+        )
+    if ev["ambiguous"]:
+        warnings.append(
+            f"{ev['ambiguous']} acquisitions could not choose between look-alike poses "
+            f"(flags bit 2): {sym.describe()}"
+        )
     info = {
         "solver": solver_name,
         "settings": settings.to_dict(),
@@ -212,6 +242,7 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
             "source": model.fit_info.get("source"),
             "fingerprint": fingerprint,
             "residual_map": model.residual_map is not None,
+            "symmetry": sym.to_dict(),
         },
         "noise_v": dict(zip(lay.channels, map(float, model.noise_v), strict=True)),
         "layout": lay.to_dict(),
@@ -221,12 +252,51 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         "valid": n_valid,
         "elapsed_s": elapsed,
         "samples_per_s": n / elapsed if elapsed > 0 else None,
-        "events": dict(zip(EVENT_NAMES, map(int, events), strict=True)),
+        "events": ev,
         "rejected": dict(zip(lay.channels, map(int, rejected), strict=True)),
         "stuck_excluded": dict(zip(lay.channels, map(int, screen.excluded), strict=True)),
-        "warnings": screen.warnings(),
+        "warnings": warnings,
+        "time_gaps": gaps.to_dict(),
     }
     return info, stats
+
+
+class _GapCount:
+    """Gaps in a log's time base, batch by batch: rows missing, against the typical interval."""
+
+    def __init__(self):
+        self.last = None
+        self.interval = None
+        self.count = 0
+        self.largest = 0.0
+        self.at = None
+
+    def add(self, t):
+        if not len(t):
+            return
+        d = np.diff(t) if self.last is None else np.diff(np.concatenate([[self.last], t]))
+        if self.interval is None and d.size:
+            self.interval = float(np.median(d))
+        if self.interval and d.size:
+            big = d > 2.0 * self.interval
+            self.count += int(big.sum())
+            j = int(np.argmax(d))
+            if d[j] > self.largest:
+                self.largest = float(d[j])
+                self.at = float(t[j] if self.last is None else np.concatenate([[self.last], t])[j])
+        self.last = float(t[-1])
+
+    def to_dict(self):
+        return {"interval_s": self.interval, "gaps": self.count, "largest_s": self.largest, "at_s": self.at}
+
+    def warnings(self):
+        if not self.count:
+            return []
+        return [
+            f"the log's time base has {self.count} gaps over 2 sample intervals (largest "
+            f"{self.largest:.4g} s after t = {self.at:.6g} s): predicted across, re-acquired "
+            "with continuity"
+        ]
 
 
 def model_fingerprint(model):
@@ -237,7 +307,7 @@ def model_fingerprint(model):
     cached = model.__dict__.get("_fingerprint")  # models are frozen: hash once
     if cached is None:
         doc = model.to_dict()
-        for key in ("fit", "noise_v"):  # statistics, not the field: a new noise is the same model
+        for key in ("fit", "noise_v", "symmetry"):  # statistics and what follows from the field
             doc.pop(key, None)
         cached = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
         object.__setattr__(model, "_fingerprint", cached)
@@ -355,4 +425,5 @@ def estimate(
         stats["events"],
         stats["rejected"],
         stats["warnings"],
+        [] if model.lattice().is_pitch else [model.lattice().describe()],
     )

@@ -78,6 +78,7 @@ class FitResult:
             "residual rms per channel: "
             + ", ".join(f"{ch} {1e3 * v:.3f} mV" for ch, v in self.residual_rms_v.items())
         )
+        lines.append("symmetry: " + m.lattice().describe())
         return "\n".join(lines)
 
 

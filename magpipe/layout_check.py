@@ -81,6 +81,10 @@ class LayoutCheckResult:
             )
         )
         a = self.ambiguity
+        if "symmetry" in a:
+            from .field.symmetry import Symmetry
+
+            lines.append("symmetry: " + Symmetry.from_dict(a["symmetry"], g["pitch_mm"]).describe())
         pair = a["nearest_pair"]
         near = (
             ""
@@ -91,7 +95,7 @@ class LayoutCheckResult:
         if a["ambiguous_poses"]:
             lines.append(
                 f"AMBIGUOUS: {a['ambiguous_poses']} of {a['poses_checked']} poses have "
-                f"a look-alike farther than {a['exclusion_mm']:.3g} mm within "
+                f"a look-alike farther than {a['exclusion_mm']:.3g} mm (besides the symmetry) within "
                 f"{a['threshold_sigma']:g} sigma; worst pair {near}"
             )
         else:
@@ -183,10 +187,13 @@ def _lever_mm(layout):
     return float(np.sqrt(np.mean(r**2))) if r.size else 1.0
 
 
-def _pose_dist(a, b, pitch, lever):
-    """Distance of poses (.., 3) modulo the pitch: xy in mm, theta as lever * dtheta."""
-    d = (b[..., :2] - a[..., :2] + pitch / 2) % pitch - pitch / 2
-    return np.sqrt(np.sum(d**2, axis=-1) + (lever * (b[..., 2] - a[..., 2])) ** 2)
+def _pose_dist(a, b, sym, lever):
+    """Distance of poses (.., 3) modulo the readings' symmetry lattice (every pitch, or more
+    often): xy in mm, theta as lever * dtheta."""
+    dx = b[..., 0] - a[..., 0]
+    dy = b[..., 1] - a[..., 1]
+    sx, sy = sym.fold(dx, dy)
+    return np.sqrt((dx - sx) ** 2 + (dy - sy) ** 2 + (lever * (b[..., 2] - a[..., 2])) ** 2)
 
 
 def _local_minima(d2, shape):
@@ -221,8 +228,9 @@ def _refine(model, target, start, sw, dof, pitch, theta_lim, iters=25):
     return q, np.sum(((h - target) * sw) ** 2, axis=1)
 
 
-def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, sigmas, keep=4, chunk=256):
-    """For each pose: its nearest look-alike (pose, distance in sigma) beyond pitch/20.
+def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, sigmas, sym, keep=4, chunk=256):
+    """For each pose: its nearest look-alike (pose, distance in sigma) beyond pitch/20, not
+    counting the translations of the readings' symmetry ``sym`` (which no layout breaks).
 
     Candidates: the local minima of the readings' distance over a candidate grid (other
     basins), refined by Gauss-Newton, and the sphere of radius pitch/20 around the pose
@@ -250,7 +258,7 @@ def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, si
         d2 = np.sum(a32**2, axis=1)[:, None] + nq2[None, :] - 2 * a32 @ hq32.T
         # local minima of the readings' distance, away from p: the starts of the refinement
         r, c = np.nonzero(_local_minima(d2, shape))
-        far = _pose_dist(p[r], cand[c], pitch, lever) > excl
+        far = _pose_dist(p[r], cand[c], sym, lever) > excl
         r, c = r[far], c[far]
         order = np.lexsort((d2[r, c], r))
         r, c = r[order], c[order]
@@ -264,7 +272,7 @@ def _ambiguity(model, poses, dof, pitch, lever, theta_lim, n_cand, n_theta_c, si
         ok[slot] = True
         target = np.repeat(a / sw, k, axis=0)
         q, d2r = _refine(model, target, starts, sw, dof, pitch, theta_lim)
-        sep = _pose_dist(np.repeat(p, k, axis=0), q, pitch, lever)
+        sep = _pose_dist(np.repeat(p, k, axis=0), q, sym, lever)
         d2r = np.where(ok & (sep > excl) & np.isfinite(d2r), d2r, np.inf).reshape(-1, k)
         j = np.argmin(d2r, axis=1)
         rows = np.arange(len(p))
@@ -352,6 +360,9 @@ def layout_check(
     worst.update({f"{ax}_bound": float(std[w, k] * _SCALE[ax]) for k, ax in enumerate(axes)})
 
     lever = _lever_mm(lay)
+    from .field.symmetry import find_symmetry
+
+    sym = find_symmetry(m, sigmas=sigmas, theta_range_rad=th_lim)
     d, q = _ambiguity(
         m,
         poses,
@@ -362,6 +373,7 @@ def layout_check(
         2 * grid if dof == 2 else grid,
         max(2 * n_th - 1, 1) if dof == 3 else 1,
         sigmas,
+        sym,
     )
     amb = d < sigmas
     nearest = None
@@ -371,7 +383,7 @@ def layout_check(
             "a": _pdict(poses[i]),
             "b": _pdict(q[i]),
             "distance_sigma": float(d[i]),
-            "separation_mm": float(_pose_dist(poses[i], q[i], pitch, lever)),
+            "separation_mm": float(_pose_dist(poses[i], q[i], sym, lever)),
         }
     ambiguity = {
         "poses_checked": int(len(poses)),
@@ -380,6 +392,7 @@ def layout_check(
         "exclusion_mm": pitch / 20,
         "theta_lever_mm": lever,
         "nearest_pair": nearest,
+        "symmetry": sym.to_dict(),
     }
     gridinfo = {
         "nx": grid,

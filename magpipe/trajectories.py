@@ -73,6 +73,22 @@ def fast(t, duration, pitch, rate):
     return x, y, np.zeros_like(t)
 
 
+def sweeps(t, duration, pitch, rate):
+    """Fast sweeps over +-2.4 pitches in x, at up to 0.4 pitch per sample (speed ~ sin^2),
+    back and forth, with a slow wave in y: hard moves that stay over a 12-pitch array. The
+    first sweep starts at the origin, half way."""
+    span = 4.8 * pitch
+    vmax = 0.4 * pitch * rate
+    period = 2 * span / vmax  # one sweep: the mean speed is vmax / 2
+    u = t / period + 0.5
+    k = np.floor(u)
+    f = u - k
+    s = span * (f - np.sin(2 * np.pi * f) / (2 * np.pi))
+    x = np.where(k % 2 == 0, -span / 2 + s, span / 2 - s)
+    y = 0.2 * pitch * np.sin(2 * np.pi * t / (4 * period))
+    return x, y, np.zeros_like(t)
+
+
 def rotation(t, duration, pitch, rate):
     """Rotation sweeps +-16 deg (Kawato-Kim's range) while the platen wanders about (1, 1) pitch."""
     tc = np.maximum(t - 0.1 * duration, 0.0)
@@ -108,7 +124,7 @@ def standstill(t, duration, pitch, rate):
     return np.full_like(t, 0.2 * pitch), np.full_like(t, 0.15 * pitch), np.zeros_like(t)
 
 
-TRAJECTORIES = {f.__name__: f for f in (zigzag, steps, circle, fast, rotation, raster, standstill)}
+TRAJECTORIES = {f.__name__: f for f in (zigzag, steps, circle, fast, sweeps, rotation, raster, standstill)}
 
 
 def trajectory_poses(name, t_s, duration_s, pitch_mm, rate_hz):

@@ -5,6 +5,11 @@ between samples taken as the wrapped phase difference in (-pi, pi].  A jump whos
 size is near pi cannot say which way the platen went: such jumps are counted as
 ambiguous.  The solvers track poses continuously themselves; this serves logs
 from other tools (columns ``phase_x_rad, phase_y_rad``, or wrapped ``x_mm, y_mm``).
+
+Wrapped positions repeat on the readings' symmetry lattice, which on a crossed magnet
+matrix is finer than the pitch (every (p/2, p/2), :mod:`magpipe.field.symmetry`): given
+the lattice, each jump is taken as the step left after the nearest lattice vector, and a
+jump near half the look-alike distance is ambiguous.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["unwrap_phase", "unwrap", "UnwrapResult"]
+__all__ = ["unwrap_phase", "unwrap_lattice", "unwrap", "UnwrapResult"]
 
 TWO_PI = 2.0 * np.pi
 
@@ -43,6 +48,30 @@ def unwrap_phase(phase_rad, ambiguous_rad=0.9 * np.pi):
         periods = np.floor(out / TWO_PI)
     periods = np.where(np.isfinite(periods), periods, -(2**62)).astype(np.int64)
     return out, periods, amb
+
+
+def unwrap_lattice(x_mm, y_mm, lattice_mm, ambiguous_frac=0.45):
+    """Return (x (N,), y (N,), ambiguous (N,) bool): wrapped positions made continuous.
+
+    Each jump between finite samples loses its nearest vector of ``lattice_mm``
+    (((ax, ay), (bx, by)) mm, a reduced basis); a jump left longer than ``ambiguous_frac``
+    times the shortest lattice vector cannot say which way the platen went.
+    """
+    from .field.symmetry import Symmetry
+
+    sym = Symmetry(tuple(map(tuple, lattice_mm)), 0.0)
+    x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
+    ox, oy = np.full_like(x, np.nan), np.full_like(y, np.nan)
+    amb = np.zeros(x.shape, bool)
+    fin = np.flatnonzero(np.isfinite(x) & np.isfinite(y))
+    if fin.size:
+        dx, dy = np.diff(x[fin]), np.diff(y[fin])
+        sx, sy = sym.fold(dx, dy)
+        dx, dy = dx - sx, dy - sy
+        amb[fin[1:]] = np.hypot(dx, dy) >= ambiguous_frac * sym.lookalike_mm
+        ox[fin] = x[fin[0]] + np.concatenate([[0.0], np.cumsum(dx)])
+        oy[fin] = y[fin[0]] + np.concatenate([[0.0], np.cumsum(dy)])
+    return ox, oy, amb
 
 
 @dataclass
@@ -81,13 +110,17 @@ def _read_any(path):
     return ({c: np.concatenate([b[c] for b in parts]) for c in names} if parts else {}), meta
 
 
-def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None, ambiguous_rad=0.9 * np.pi):
+def unwrap(
+    path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None, ambiguous_rad=0.9 * np.pi, lattice_mm=None
+):
     """Count periods in a trajectory of within-pitch phases or positions; write absolute x, y.
 
     Reads ``phase_x_rad, phase_y_rad`` (phase 0 at the zero) or wrapped ``x_mm, y_mm``;
     writes the table with ``x_mm, y_mm`` made absolute, ``periods_x, periods_y`` and
     ``ambiguous_x, ambiguous_y`` (bool) columns.  The pitch comes from ``pitch_mm`` or
-    the file's magpipe metadata (its layout).
+    the file's magpipe metadata (its layout).  Wrapped positions are counted on
+    ``lattice_mm`` (the readings' symmetry lattice, ((ax, ay), (bx, by)) mm), else the one
+    in the file's metadata (``model.symmetry``), else every pitch.
     """
     from .atomic import check_not_input
     from .io.table import write_table
@@ -114,7 +147,19 @@ def unwrap(path, output, *, pitch_mm=None, zero_x_mm=None, zero_y_mm=None, ambig
         raise InputError("expected columns phase_x_rad, phase_y_rad or x_mm, y_mm", path=path)
     out = {k: np.asarray(v) for k, v in cols.items() if np.asarray(v).dtype.kind in "fiub"}
     counts = {}
-    for a, z in (("x", zx), ("y", zy)):
+    if lattice_mm is None:
+        lattice_mm = ((meta.get("model") or {}).get("symmetry") or {}).get("lattice_mm")
+    if lattice_mm is not None and source.startswith("wrapped"):
+        x, y, amb = unwrap_lattice(cols["x_mm"], cols["y_mm"], lattice_mm, ambiguous_rad / TWO_PI)
+        source += f" on the lattice {[list(map(float, v)) for v in lattice_mm]} mm"
+        for a, z, c in (("x", zx, x), ("y", zy, y)):
+            with np.errstate(invalid="ignore"):
+                per = np.floor((c - z) / pitch)
+            out[f"{a}_mm"] = c
+            out[f"periods_{a}"] = np.where(np.isfinite(per), per, -(2**62)).astype(np.int64)
+            out[f"ambiguous_{a}"] = amb
+            counts[a] = int(amb.sum())
+    for a, z in (("x", zx), ("y", zy)) if not counts else ():
         cont, periods, amb = unwrap_phase(ph[a], ambiguous_rad)
         out[f"{a}_mm"] = z + cont / TWO_PI * pitch
         out[f"periods_{a}"] = periods

@@ -107,6 +107,10 @@ class FieldModel:
         taken from the in-plane coefficients by Laplace's equation.
     sensor_offset_mm : ndarray, shape (S, 2), or None
         Each sensor's position error in the platen frame (added to the layout's).
+    symmetry : Symmetry or None
+        The translations under which the readings repeat, as ``fit`` found them
+        (:mod:`magpipe.field.symmetry`); None: found when first asked for
+        (:meth:`lattice`).
     """
 
     layout: Layout
@@ -119,8 +123,28 @@ class FieldModel:
     fit_info: dict = field(default_factory=dict)
     residual_map: ResidualMap | None = None
     gain: np.ndarray | None = None
+    symmetry: object = None
     axis_rad: np.ndarray | None = None
     sensor_offset_mm: np.ndarray | None = None
+
+    def lattice(self):
+        """The :class:`~magpipe.field.symmetry.Symmetry` of the readings: stored, or found
+        once per model (the model is frozen)."""
+        if self.symmetry is not None:
+            return self.symmetry
+        cached = self.__dict__.get("_symmetry")
+        if cached is None:
+            from .symmetry import find_symmetry
+
+            cached = find_symmetry(self)
+            object.__setattr__(self, "_symmetry", cached)
+        return cached
+
+    def with_symmetry(self):
+        """The model with its symmetry found and stored (written to its JSON)."""
+        from .symmetry import find_symmetry
+
+        return replace(self, symmetry=find_symmetry(self))
 
     @property
     def terms(self):
@@ -252,6 +276,8 @@ class FieldModel:
             "noise_v": dict(zip(lay.channels, self.noise_v.tolist(), strict=True)),
             "fit": self.fit_info,
         }
+        if self.symmetry is not None:
+            doc["symmetry"] = self.symmetry.to_dict()
         if self.gain is not None and np.any(np.asarray(self.gain) != 1.0):
             doc["gain"] = dict(zip(lay.channels, np.asarray(self.gain, float).tolist(), strict=True))
         if self.axis_rad is not None:
@@ -275,11 +301,13 @@ class FieldModel:
         return doc
 
     def save(self, path):
-        """Write the model JSON atomically to ``path``."""
+        """Write the model JSON atomically to ``path``, with its symmetry (found if not yet)."""
         from ..atomic import atomic_path
 
+        doc = self.to_dict()
+        doc.setdefault("symmetry", self.lattice().to_dict())
         with atomic_path(path) as tmp:
-            tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n", encoding="utf-8")
+            tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
 
     @classmethod
     def from_dict(cls, doc, path="<model>"):
@@ -322,7 +350,20 @@ class FieldModel:
             gain=_per_channel(doc, "gain", lay, path) if "gain" in doc else None,
             axis_rad=_per_item(doc, "axis_rad", lay.channels, path),
             sensor_offset_mm=_per_item(doc, "sensor_offset_mm", [s.id for s in lay.sensors], path),
+            symmetry=_symmetry(doc, lay, path),
         )
+
+
+def _symmetry(doc, lay, path):
+    if "symmetry" not in doc:
+        return None
+    from .symmetry import Symmetry
+
+    sym = Symmetry.from_dict(doc["symmetry"], lay.pitch_mm)
+    (ax, ay), (bx, by) = sym.basis_mm
+    if not np.all(np.isfinite([ax, ay, bx, by])) or abs(ax * by - ay * bx) < 1e-9:
+        raise FormatError("symmetry.lattice_mm: two finite, independent vectors expected", path=path)
+    return sym
 
 
 def _residual_map(doc, lay, path):

@@ -27,7 +27,9 @@ class SolverSettings:
     ----------
     dof : 2 (x, y; theta held at ``theta_rad``) or 3 (x, y, theta)
     theta_rad : theta held fixed when dof == 2, rad
-    start_x_mm, start_y_mm : approximate start (within half a pitch): chooses the pitch
+    start_x_mm, start_y_mm : approximate start: chooses the pitch and, where the readings
+        repeat more often than every pitch (a crossed matrix), the twin; it must lie within
+        the model's symmetry cell about the true start (``FieldModel.lattice().hint_rule()``)
     max_iter : iteration cap per sample (nls, glsdc)
     tol_mm : convergence: step, or the error a Gauss-Newton step leaves, below this (mm;
         theta scaled by 100 mm); 1 um is ~1/20 of the noise-limited precision of typical sensors
@@ -88,9 +90,15 @@ class SolverSettings:
         if self.max_iter < 1:
             raise InputError(f"max_iter must be at least 1; got {self.max_iter}")
 
-    def as_array(self, layout):
-        """The settings as the kernels' float64 array (indices ``common.S_*``)."""
+    def as_array(self, layout, lattice_mm=None):
+        """The settings as the kernels' float64 array (indices ``common.S_*``).
+
+        ``lattice_mm``: the readings' symmetry lattice ((ax, ay), (bx, by)) mm, a reduced
+        basis (:class:`magpipe.field.symmetry.Symmetry`); default every pitch in x and y.
+        """
         s = np.zeros(C.N_SETTINGS)
+        p = layout.pitch_mm
+        (s[C.S_LAT_AX], s[C.S_LAT_AY]), (s[C.S_LAT_BX], s[C.S_LAT_BY]) = lattice_mm or ((p, 0.0), (0.0, p))
         s[C.S_DOF] = self.dof
         s[C.S_THETA_FIXED] = self.theta_rad
         s[C.S_MAX_ITER] = self.max_iter

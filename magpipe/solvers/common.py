@@ -38,7 +38,11 @@ S_ANG_ACCEL_STD = 22
 S_AMP_STD = 23
 S_MAX_SPEED = 24
 S_SHORTCUT = 25
-N_SETTINGS = 26
+S_LAT_AX = 26  # the readings' symmetry lattice (magpipe.field.symmetry): a reduced basis, mm
+S_LAT_AY = 27
+S_LAT_BX = 28
+S_LAT_BY = 29
+N_SETTINGS = 30
 
 # output columns
 O_X = 0
@@ -72,7 +76,10 @@ E_LOST = 2
 E_PREDICTED = 3
 E_OUTSIDE = 4
 E_INVALID = 5
-N_EVENTS = 6
+E_UNCERTAIN = 6  # a gap the motion could not bridge: the period count from then on may be off
+N_EVENTS = 7
+
+CHI2_TIE = 4.0  # candidates whose costs differ by less (2 sigma) fit the readings alike
 
 
 @njit(cache=True)
@@ -360,6 +367,51 @@ def gauss_newton_core(
     return cost, it, converged
 
 
+@njit(cache=True, inline="always")
+def lattice_fold(dx, dy, st):
+    """The vector of the readings' symmetry lattice nearest (dx, dy) mm: (sx, sy).
+
+    Poses a lattice vector apart read alike (every pitch; every (p/2, p/2) on a crossed
+    matrix), so an acquisition folds its fix onto the cell nearest its centre."""
+    ax = st[S_LAT_AX]
+    ay = st[S_LAT_AY]
+    bx = st[S_LAT_BX]
+    by = st[S_LAT_BY]
+    det = ax * by - ay * bx
+    i0 = np.floor((by * dx - bx * dy) / det)
+    j0 = np.floor((-ay * dx + ax * dy) / det)
+    best = np.inf
+    sx = 0.0
+    sy = 0.0
+    for di in range(-1, 3):
+        for dj in range(-1, 3):
+            px = (i0 + di) * ax + (j0 + dj) * bx
+            py = (i0 + di) * ay + (j0 + dj) * by
+            d = (dx - px) * (dx - px) + (dy - py) * (dy - py)
+            if d < best:
+                best = d
+                sx = px
+                sy = py
+    return sx, sy
+
+
+@njit(cache=True, inline="always")
+def lookalike_mm(st):
+    """Distance to the nearest pose that reads alike: the lattice's shortest vector, mm."""
+    return np.hypot(st[S_LAT_AX], st[S_LAT_AY])
+
+
+@njit(cache=True, inline="always")
+def motion_reach_mm(dt, st, have_velocity):
+    """How far (mm, ~2 sigma) the platen may be from a constant-velocity prediction ``dt``
+    seconds on: 2 x (1/2 accel_std dt^2), and any speed up to the limit where no velocity
+    is known.  Past half the look-alike distance the motion cannot tell twins apart."""
+    r = st[S_ACCEL_STD] * dt * dt
+    if not have_velocity:
+        r += st[S_MAX_SPEED] * dt
+    return r
+
+
 @njit(cache=True)
 def acquire_ws(
     v,
@@ -371,7 +423,7 @@ def acquire_ws(
     center_y,
     theta_range,
     grid_n,
-    pitch,
+    st,
     huber,
     m,
     h,
@@ -379,13 +431,18 @@ def acquire_ws(
     outside,
     best_pose,
     ws,
+    decide_mm,
 ):
     """Global search over one pitch (and theta): coarse grid, then Gauss-Newton from the best.
 
-    The pose found is shifted by whole pitches to lie nearest (center_x, center_y).
-    Returns (cost, ambiguous): ambiguous when a distinct pose (farther than pitch/20)
-    fits within a cost difference of 4 (2 sigma in chi-square units).
+    Every candidate is folded by the readings' symmetry lattice onto the cell nearest
+    (center_x, center_y) (the start hint or the motion's prediction), where look-alike
+    twins coincide.  Among the candidates that fit within ``CHI2_TIE`` of the best, the one
+    nearest the centre wins, never one with a marginally lower cost.  Returns (cost,
+    ambiguous): ambiguous when another distinct pose (farther than pitch/20) fits as well
+    and lies within ``decide_mm`` as near the centre, so the centre cannot decide.
     """
+    pitch = st[S_PITCH]
     n_th = 1 if n_dof == 2 else max(3, int(2.0 * theta_range / np.deg2rad(4.0)) + 1)
     n_keep = 6
     keep_cost = np.full(n_keep, np.inf)
@@ -411,16 +468,16 @@ def acquire_ws(
                     keep_pose[worst, 2] = pose[2]
     ref_cost = np.full(n_keep, np.inf)
     ref_pose = np.zeros((n_keep, 3))
+    ref_d = np.full(n_keep, np.inf)
     for q in range(n_keep):
         if not np.isfinite(keep_cost[q]):
             continue
         for i in range(3):
             pose[i] = keep_pose[q, i]
         c, _, _ = gauss_newton_ws(v, inv_var, use, pose, n_dof, 30, 1e-7, huber, m, h, jac, outside, ws)
-        # fold into the pitch nearest the centre; a model with residual maps is not
-        # periodic, so refine again where the fold moved the pose
-        sx = pitch * np.floor((pose[0] - center_x) / pitch + 0.5)
-        sy = pitch * np.floor((pose[1] - center_y) / pitch + 0.5)
+        # fold onto the lattice cell nearest the centre; a model with residual maps is
+        # not periodic, so refine again where the fold moved the pose
+        sx, sy = lattice_fold(pose[0] - center_x, pose[1] - center_y, st)
         if sx != 0.0 or sy != 0.0:
             pose[0] -= sx
             pose[1] -= sy
@@ -431,22 +488,26 @@ def acquire_ws(
         ref_cost[q] = c
         for i in range(3):
             ref_pose[q, i] = pose[i]
+        ref_d[q] = np.hypot(pose[0] - center_x, pose[1] - center_y) + 100.0 * abs(pose[2] - theta_fixed)
+    c_min = np.inf
+    for q in range(n_keep):
+        c_min = min(c_min, ref_cost[q])
     b = 0
-    for q in range(1, n_keep):
-        if ref_cost[q] < ref_cost[b]:
+    for q in range(n_keep):
+        if ref_cost[q] <= c_min + CHI2_TIE and (ref_d[q] < ref_d[b] or ref_cost[b] > c_min + CHI2_TIE):
             b = q
     for i in range(3):
         best_pose[i] = ref_pose[b, i]
     ambiguous = False
     for q in range(n_keep):
-        if q == b or not np.isfinite(ref_cost[q]):
+        if q == b or not ref_cost[q] <= c_min + CHI2_TIE:
             continue
         dx = ref_pose[q, 0] - ref_pose[b, 0]
         dy = ref_pose[q, 1] - ref_pose[b, 1]
-        dx -= pitch * np.floor(dx / pitch + 0.5)
-        dy -= pitch * np.floor(dy / pitch + 0.5)
+        sx, sy = lattice_fold(dx, dy, st)
         dth = abs(ref_pose[q, 2] - ref_pose[b, 2]) * 100.0
-        if (np.hypot(dx, dy) > pitch / 20.0 or dth > pitch / 20.0) and ref_cost[q] - ref_cost[b] < 4.0:
+        distinct = np.hypot(dx - sx, dy - sy) > pitch / 20.0 or dth > pitch / 20.0
+        if distinct and ref_d[q] < ref_d[b] + decide_mm:
             ambiguous = True
     return ref_cost[b], ambiguous
 

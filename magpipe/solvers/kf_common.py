@@ -28,7 +28,15 @@ from ..field.fixed_heading import heading_work, predict_points_heading
 from ..field.kernels import predict_m, predict_points, predict_ws, workspace
 from . import common as C
 from .borrow import borrow, borrow_model
-from .common import acquire_ws, gauss_newton_ws, has_outside_noise, normal_equations, outside_weights
+from .common import (
+    acquire_ws,
+    gauss_newton_ws,
+    has_outside_noise,
+    lattice_fold,
+    lookalike_mm,
+    normal_equations,
+    outside_weights,
+)
 from .kf_nominal import ekf_nominal, forward_rows, sym_downdate, ukf_nominal, ukf_residual_ss
 
 __all__ = [
@@ -56,13 +64,15 @@ K_BAD = 2  # consecutive samples whose innovation failed the NIS gate (or since 
 K_LOST = 3  # 1 while the lock is lost (counted once in E_LOST)
 K_X = 4  # state (NX_MAX)
 K_P = K_X + NX_MAX  # covariance, NX_MAX x NX_MAX row-major
-CARRY_SIZE = K_P + NX_MAX * NX_MAX
+K_UNC = K_P + NX_MAX * NX_MAX  # 1 after a gap the motion could not bridge (sticky)
+CARRY_SIZE = K_UNC + 1
 
 V0_STD = 500.0  # prior std of the velocity at a fix, mm/s
 W0_STD = 5.0  # prior std of the angular velocity at a fix, rad/s
 AMP0_STD = 0.3  # prior std of the amplitude gains at the start (relative)
 LOCAL_FRAC = 1.0 / 20.0  # predicted position std above pitch * this: fix globally, not locally
-PERIOD_FRAC = 0.25  # predicted position std above pitch * this: the period count may be off
+PERIOD_FRAC = 0.25  # predicted position std above the look-alike distance * this: the period
+# count may be off (2 sigma past half the distance to the nearest pose that reads alike)
 MAX_IEKF = 5  # linearizations of an iterated EKF update
 THETA_ARM_MM = 100.0  # theta std is compared with positions at this arm (common's convention)
 
@@ -466,10 +476,11 @@ def ukf_moments(
 
 
 @njit(cache=True)
-def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose, cov, keep, ws):
+def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose, cov, keep, ws, decide_mm):
     """Solve one sample globally around (cx, cy) mm: pose (3,) and its covariance (dof, dof).
 
-    Global search over one pitch, folded to the pitch nearest (cx, cy), then Gauss-Newton.
+    Global search over one pitch, folded by the readings' symmetry lattice onto the cell
+    nearest (cx, cy) (of look-alikes, the nearest: :func:`acquire_ws`), then Gauss-Newton.
     The covariance is the inverse information scaled by the reduced chi-square where the
     fit is worse than the noise (model error).  A misfit explained by single channels
     drops them (worst first).  Returns (cost, ambiguous, iterations, channels used,
@@ -491,7 +502,7 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
         cy,
         st[C.S_THETA_RANGE],
         int(st[C.S_ACQ_GRID]),
-        pitch,
+        st,
         huber,
         m,
         h,
@@ -499,6 +510,7 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
         outside,
         pose,
         ws,
+        decide_mm,
     )
     cost, iters, _ = gauss_newton_ws(
         v, inv_var, use, pose, dof, max_iter, st[C.S_TOL_MM], huber, m, h, jac, outside, ws
@@ -537,8 +549,9 @@ def global_fix(v, inv_var, use, n_use, dof, cx, cy, st, m, h, jac, outside, pose
         pose[0] = p0x
         pose[1] = p0y
         pose[2] = p0t
-    pose[0] -= pitch * np.floor((pose[0] - cx) / pitch + 0.5)
-    pose[1] -= pitch * np.floor((pose[1] - cy) / pitch + 0.5)
+    sx, sy = lattice_fold(pose[0] - cx, pose[1] - cy, st)
+    pose[0] -= sx
+    pose[1] -= sy
     predict_m(pose, m, h, jac, outside, ws)
     _, a, _ = normal_equations(v, h, jac, inv_var, use, dof, 0.0)
     scale = max(1.0, cost / max(n_use - dof, 1))
@@ -894,6 +907,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     nm = dof + na
     iv = dof + na
     pitch = st[C.S_PITCH]
+    period_var = (PERIOD_FRAC * lookalike_mm(st)) ** 2
     gate = st[C.S_RES_GATE]
     ogate = st[C.S_OUTLIER_GATE]
     min_ch = int(st[C.S_MIN_CHANNELS])
@@ -980,6 +994,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     # the carried state
     lock = carry[K_LOCK] > 0
     lost = carry[K_LOST] > 0
+    unc = carry[K_UNC] > 0
     t_state = carry[K_T]
     bad = int(carry[K_BAD])
     x = borrow(work[27])
@@ -1019,7 +1034,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             flags |= C.F_PREDICTED
             if lock:
                 _write(o, x, p, dof, na, th_fix)
-                if var_pos > (PERIOD_FRAC * pitch) ** 2:
+                if var_pos > period_var:
                     flags |= C.F_PERIOD_UNCERTAIN
             o[C.O_ITER] = 0
             o[C.O_VALID] = 0.0
@@ -1402,7 +1417,23 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                     coef_g.flat[q] = ga * mx[2].flat[q] + gb * my[2].flat[q]
             mg = (m[0], m[1], coef_g, m[3], m[4], m[5], m[6], m[7], m[8], m[9], m[10], m[11], m[12])
             cost, amb, iters, n_use, n_drop = global_fix(
-                v, inv_var, use, n_avail, dof, cx, cy, st, mg, h0, jac, outside, pose, cov, keep, wsk
+                v,
+                inv_var,
+                use,
+                n_avail,
+                dof,
+                cx,
+                cy,
+                st,
+                mg,
+                h0,
+                jac,
+                outside,
+                pose,
+                cov,
+                keep,
+                wsk,
+                max(0.05 * pitch, 2.0 * np.sqrt(var_pos)) if fix > 1 else 0.05 * pitch,
             )
             if fix > 1:
                 events[C.E_REACQUIRED] += 1
@@ -1433,8 +1464,9 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 else:
                     _reset_pose(x, p, nx, dof, na, pose, cov)
                 repair_cov(p, nx, lp)
-                if fix > 1 and var_pos > (PERIOD_FRAC * pitch) ** 2:
-                    flags |= C.F_PERIOD_UNCERTAIN
+                if fix > 1 and var_pos > period_var and not unc:
+                    unc = True  # from here on: the motion could not bridge the gap
+                    events[C.E_UNCERTAIN] += 1
                 lock = True
                 lost = False
                 bad = 0
@@ -1458,12 +1490,14 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 events[C.E_LOST] += 1
         if lock:
             _write(o, x, p, dof, na, th_fix)
-            if var_pos > (PERIOD_FRAC * pitch) ** 2 and not valid:
+            if var_pos > period_var and not valid:
                 flags |= C.F_PERIOD_UNCERTAIN
         elif fix_pose:  # no lock yet: show the failed fix, not valid
             o[C.O_X] = pose[0]
             o[C.O_Y] = pose[1]
             o[C.O_TH] = pose[2]
+        if unc:
+            flags |= C.F_PERIOD_UNCERTAIN
         o[C.O_ITER] = iters
         o[C.O_VALID] = 1.0 if valid else 0.0
         o[C.O_FLAGS] = flags
@@ -1473,6 +1507,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
     carry[K_T] = t_state
     carry[K_BAD] = bad
     carry[K_LOST] = 1.0 if lost else 0.0
+    carry[K_UNC] = 1.0 if unc else 0.0
     for a in range(NX_MAX):
         carry[K_X + a] = x[a]
         for b in range(NX_MAX):

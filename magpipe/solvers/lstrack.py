@@ -43,7 +43,8 @@ K_T = 8  # time of the last pose
 K_TP = 9  # time of the one before
 K_GAP = 10  # samples since the last valid pose
 K_VS = 11  # smoothed velocity (3): nls's warm start
-CARRY_SIZE = 14
+K_UNC = 14  # 1 after a gap the motion could not bridge: the period count may be off since
+CARRY_SIZE = 15
 VEL_GAIN = 0.2  # smoothing of the warm start's velocity (exponential, per sample)
 
 
@@ -197,9 +198,10 @@ def _refine(
 
 
 @njit(cache=True)
-def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws):
+def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws, decide_mm):
     """Global acquisition around ``pred`` into ``pose``, then the solver's own refinement.
 
+    Of look-alike fixes the one nearest ``pred`` is taken (see :func:`acquire_ws`).
     Returns (cost, ambiguous, iterations).
     """
     _, ambiguous = acquire_ws(
@@ -212,7 +214,7 @@ def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, w
         pred[1],
         st[C.S_THETA_RANGE],
         int(st[C.S_ACQ_GRID]),
-        st[C.S_PITCH],
+        st,
         st[C.S_HUBER],
         m,
         h,
@@ -220,12 +222,25 @@ def _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, w
         outside,
         pose,
         ws,
+        decide_mm,
     )
     step, trial, g, g1, a, a1 = ws_scratch(ws)
     cost, iters, _ = _refine(
         mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
     )
     return cost, ambiguous, iters
+
+
+@njit(cache=True)
+def _reject_and_refine(worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc):
+    """Drop channel ``worst`` as an outlier (counted in ``rejected``) and refine ``pose`` without
+    it (a cold path: a sample with an outlier).  Returns (cost, iterations, converged)."""
+    use[worst] = False
+    rejected[worst] += 1
+    step, trial, g, g1, a, a1 = sc
+    return _refine(
+        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
+    )
 
 
 @njit(cache=True)
@@ -315,6 +330,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
     ones = borrow(work[11])
     v = borrow(work[12])
     pose = borrow(work[13])
+    sc = (sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1)
     pred = borrow(work[14])
     alt = borrow(work[15])
     diag = borrow(work[16])
@@ -345,16 +361,36 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 for q in range(3):
                     pred[q] += r * (carry[K_X + q] - carry[K_PX + q])
         elif carry[K_NPREV] > 0:
-            # lock lost: search around the last good pose, so the period count carries on
+            # lock lost: search around the last good pose, so the period count carries on (not
+            # coasting on its velocity: a platen that leaves the array and comes back would
+            # be looked for metres away)
             for q in range(3):
                 pred[q] = carry[K_X + q]
-            flags |= C.F_PERIOD_UNCERTAIN
         else:
             pred[0] = st[C.S_START_X]
             pred[1] = st[C.S_START_Y]
             pred[2] = st[C.S_THETA_FIXED]
         if n_dof == 2:
             pred[2] = st[C.S_THETA_FIXED]
+        # after a gap (missing rows, invalid samples, lost lock) the motion must bridge it:
+        # past half the look-alike distance it cannot, and the period count may be off
+        reach = 0.0
+        if carry[K_NPREV] > 0:
+            dt_gap = t[i] - carry[K_T]
+            interval = carry[K_T] - carry[K_TP] if carry[K_NPREV] >= 2 else 0.0
+            if carry[K_GAP] > 0 or not lock or (interval > 0.0 and dt_gap > 2.5 * interval):
+                reach = C.motion_reach_mm(dt_gap, st, carry[K_NPREV] >= 2)
+                if not lock and carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
+                    # held at the last pose: it may have gone on at its last speed
+                    d_t = carry[K_T] - carry[K_TP]
+                    vx = (carry[K_X] - carry[K_PX]) / d_t
+                    vy = (carry[K_X + 1] - carry[K_PX + 1]) / d_t
+                    reach += np.hypot(vx, vy) * dt_gap
+                if reach > 0.5 * C.lookalike_mm(st) and carry[K_UNC] == 0.0:
+                    carry[K_UNC] = 1.0
+                    events[C.E_UNCERTAIN] += 1
+        bridged = lock and carry[K_UNC] == 0.0
+        decide = max(0.05 * st[C.S_PITCH], reach)
         # channels of sensors outside a residual map weigh with the plain model's residual
         if has_out_noise:
             outside_weights(pred, True, st, m, inv_var_in, iv, h, jac, outside, ws)
@@ -374,7 +410,8 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
             # a gross outlier shows at the prediction already: drop it before it drags the fit
             predict_m(pose, m, h, jac, outside, ws)
             worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
-            if worst >= 0 and zmax > 4.0 * outlier_gate and z2 < outlier_gate and n_use > min_ch:
+            trusted = reach == 0.0  # after a gap the prediction is too rough to judge channels
+            if trusted and worst >= 0 and zmax > 4.0 * outlier_gate and z2 < outlier_gate and n_use > min_ch:
                 use[worst] = False
                 n_use -= 1
                 rejected[worst] += 1
@@ -403,7 +440,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
             )
         else:
             cost, ambiguous, iters = _acquire(
-                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws
+                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pose, ws, decide
             )
             acquired = True
         # an outlier left after the fit: reject the worst channel (one per sample at most,
@@ -411,10 +448,19 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
         if n_rej == 0 and n_use > min_ch:
             worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
             if worst >= 0 and zmax > outlier_gate:
-                use[worst] = False
                 n_use -= 1
-                rejected[worst] += 1
                 flags |= C.F_REJECTED
+                cost, it2, conv = _reject_and_refine(
+                    worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
+                )
+                iters += it2
+        # continuity: a fix nearer a look-alike twin of the prediction than the prediction
+        # itself is that twin (the motion bridges the step): fold it back
+        if bridged:
+            sx, sy = C.lattice_fold(pose[0] - pred[0], pose[1] - pred[1], st)
+            if sx != 0.0 or sy != 0.0:
+                pose[0] -= sx
+                pose[1] -= sy
                 cost, it2, conv = _refine(
                     mode,
                     v,
@@ -453,7 +499,9 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 bad = True
         if bad and lock:
             # re-acquire around the prediction and keep whichever explains the readings best
-            c_alt, amb, it2 = _acquire(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws)
+            c_alt, amb, it2 = _acquire(
+                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws, decide
+            )
             iters += it2
             events[C.E_REACQUIRED] += 1
             acquired = True
@@ -463,6 +511,18 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 cost = c_alt
                 ambiguous = amb
                 jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
+            # the re-acquired pose may still carry one outlier channel (a spike that failed
+            # the residual check): drop it as at a tracked sample, once
+            predict_m(pose, m, h, jac, outside, ws)
+            worst, zmax, z2 = _worst_channel(v, h, inv_var, use)
+            if (flags & C.F_REJECTED) == 0 and n_use > min_ch and worst >= 0 and zmax > outlier_gate:
+                n_use -= 1
+                dof_left = max(n_use - n_dof, 1)
+                flags |= C.F_REJECTED
+                cost, it2, conv = _reject_and_refine(
+                    worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
+                )
+                iters += it2
             predict_m(pose, m, h, jac, outside, ws)
             normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
             inverse_diag(sc_a, n_dof, diag)
@@ -472,8 +532,8 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
         if ambiguous:
             flags |= C.F_AMBIGUOUS
             events[C.E_AMBIGUOUS] += 1
-        if carry[K_GAP] > 0 and lock:
-            flags |= C.F_PERIOD_UNCERTAIN if carry[K_GAP] > 2 else 0
+        if carry[K_UNC] > 0.0:
+            flags |= C.F_PERIOD_UNCERTAIN
         for s_ in range(outside.shape[0]):
             if outside[s_]:
                 flags |= C.F_OUTSIDE_MAP
