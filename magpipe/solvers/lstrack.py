@@ -456,7 +456,8 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 iters += it2
         # continuity: a fix nearer a look-alike twin of the prediction than the prediction
         # itself is that twin (the motion bridges the step): fold it back
-        if bridged:
+        # (a nonzero lattice vector is nearest only past half the look-alike distance)
+        if bridged and abs(pose[0] - pred[0]) + abs(pose[1] - pred[1]) > 0.5 * C.lookalike_mm(st):
             sx, sy = C.lattice_fold(pose[0] - pred[0], pose[1] - pred[1], st)
             if sx != 0.0 or sy != 0.0:
                 pose[0] -= sx
