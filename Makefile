@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench bench-batch lint clean clean-cache
+.PHONY: install demo test bench bench-batch lint clean clean-cache fresh-cache
 
 install: $(STAMP)
 
@@ -42,7 +42,16 @@ demo: install
 clean-cache:
 	find magpipe -name '*.nbi' -delete -o -name '*.nbc' -delete
 
-test: install
+# numba keys a cached kernel on its own file only: a change in a callee's module leaves it
+# stale.  Where a module with kernels is newer than the oldest cache index, drop them all.
+fresh-cache:
+	@oldest=$$(find magpipe -name '*.nbi' -printf '%T@ %p\n' | sort -n | head -1 | cut -d' ' -f2); \
+	if [ -n "$$oldest" ] && [ -n "$$(find $$(grep -rl njit magpipe --include='*.py') -newer "$$oldest")" ]; then \
+	  echo "sources changed since numba cached its kernels: clearing the caches"; \
+	  find magpipe -name '*.nbi' -delete -o -name '*.nbc' -delete; \
+	fi
+
+test: install fresh-cache
 	$(BIN)/python -m pytest -q
 
 bench: install bench-batch
