@@ -938,7 +938,7 @@ def _fit_at(
     return FieldCalResult(new, info)
 
 
-PHYS_ITER = 4  # Gauss-Newton passes of the sensor model with the maps
+PHYS_ITER = 3  # Gauss-Newton passes of the sensor model with the maps
 _PARAMS = ("offset_x", "offset_y", "gain_ratio", "axis_angle", "tilt_x", "tilt_y", "position_x", "position_y")
 
 
@@ -1007,6 +1007,33 @@ def _world(base, si, cz, qx, qy, rm):
     return f
 
 
+def _solve_blocks(nes_s, wts, pen, smooth, folds, n_map, free):
+    """:func:`_solve` for maps and a few unpenalized parameters (``free`` (P,) those fitted,
+    the rest held at zero): the parameters by their Schur complement, the maps by one
+    sparse factorization (the parameters' dense columns would slow conjugate gradients)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    a, b = None, None
+    for ne, w in zip(nes_s, wts, strict=True):
+        m, v = ne.total(folds, w)
+        if m is not None:
+            a, b = (m, v) if a is None else (a + m, b + v)
+    a = sp.csr_matrix(a)
+    lam = smooth * max(float(a.diagonal()[:n_map].mean()), 1e-300)
+    idx = np.flatnonzero(free) + n_map
+    amm = (a[:n_map, :n_map] + lam * pen).tocsc()
+    amp = a[:n_map][:, idx].toarray()
+    lu = splu(amm, permc_spec="COLAMD")
+    x = lu.solve(np.column_stack([b[:n_map], amp]))
+    schur = a[idx][:, idx].toarray() - amp.T @ x[:, 1:]
+    p = np.linalg.lstsq(schur, b[idx] - amp.T @ x[:, 0], rcond=1e-12)[0]
+    out = np.zeros(n_map + len(free))
+    out[:n_map] = x[:, 0] - x[:, 1:] @ p
+    out[idx] = p
+    return out
+
+
 def _physical(
     source,
     base,
@@ -1024,8 +1051,6 @@ def _physical(
     """Gauss-Newton of each two-axis sensor's physical model (``phys``: sensor indices)
     together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
     the last pass, the last pass's solutions on the training rows)."""
-    import scipy.sparse as sp
-
     from .field.sensor_axes import laplace_z
 
     lay = base.layout
@@ -1093,19 +1118,13 @@ def _physical(
                             nes[si][ai].add(a, y[sel], fold)
         sols = {}
         for si in phys:
-            fixed = np.zeros(len(_PARAMS))
-            fixed[6:] = 0.0 if fit_position else 1.0  # held at zero where not fitted
-            pen = sp.block_diag([_penalty(shape[0], shape[1], 2), sp.diags(fixed)]).tocsc()
+            free = np.arange(len(_PARAMS)) < (8 if fit_position else 6)
+            pen = _penalty(shape[0], shape[1], 2)
             wts = weights[ch0[si] : ch0[si] + 2]
-            n_coef = n_map + len(_PARAMS)
-            x0 = np.concatenate(
-                [np.stack([coef[si, 0], coef[si, 1]], axis=-1).ravel(), np.zeros(len(_PARAMS))]
-            )
-            if auto_smooth and it == PHYS_ITER - 1:  # the smoothing again, with the sensor model
-                smooth[sensors[si].id], c_tr, _ = _choose_smooth(nes[si], wts, pen, n_coef, "auto", x0)
-            else:
-                c_tr = x0
-            sol = _solve(nes[si], wts, pen, smooth[sensors[si].id], (0, 1), n_coef, x0=c_tr)
+            lam = smooth[sensors[si].id]
+            last = it == PHYS_ITER - 1  # the held-out residual: a solve on the training rows
+            c_tr = _solve_blocks(nes[si], wts, pen, lam, (0,), n_map, free) if last else None
+            sol = _solve_blocks(nes[si], wts, pen, lam, (0, 1), n_map, free)
             sols[si] = (c_tr, sol)
             grid = sol[:n_map].reshape(shape[0], shape[1], 2)
             coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
