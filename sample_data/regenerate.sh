@@ -23,7 +23,7 @@ $M simulate --layout linear4.json --trajectory zigzag --rate 800 --duration 5 --
 # channel axes up to 1 deg off in and out of plane)
 CROSSED="--field halbach --pattern crossed --gap-mm 2.5 --remanence-spread 0.01 --direction-error-deg 1 --magnet-pos-error-mm 0.05 --magnet-seed 7"
 HEAD="--noise-mv 1 --offset-mv 20 --gain-error 0.02 --sensor-pos-error-mm 0.1 --axis-error-deg 1 --tilt-deg 1 --uniform-errors --sensor-seed 3"
-$M simulate --layout kawato3.json --trajectory raster --rate 100 --duration 150 --seed 11 $CROSSED $HEAD -o crossed_raster.parquet
+$M simulate --layout kawato3.json --trajectory raster --rate 300 --duration 150 --seed 11 $CROSSED $HEAD -o crossed_raster.parquet
 $M simulate --layout kawato3.json --trajectory circle --rate 800 --duration 10 --seed 12 $CROSSED $HEAD -o crossed_circle.parquet
 $M simulate --layout kawato3.json --trajectory rotation --rate 800 --duration 10 --seed 13 $CROSSED $HEAD -o crossed_rotation.parquet
 $M simulate --layout kawato3.json --trajectory sweeps --rate 100 --duration 4 --seed 14 $CROSSED $HEAD -o crossed_sweeps.parquet

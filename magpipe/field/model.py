@@ -305,6 +305,10 @@ class FieldModel:
         from ..atomic import atomic_path
 
         doc = self.to_dict()
+        if self.residual_map is not None:  # whether the maps tell twins apart: theirs to say
+            from .symmetry import find_symmetry
+
+            doc["symmetry"] = find_symmetry(self).to_dict()
         doc.setdefault("symmetry", self.lattice().to_dict())
         with atomic_path(path) as tmp:
             tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")

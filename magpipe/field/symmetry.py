@@ -248,7 +248,12 @@ def find_symmetry(model, *, sigmas=3.0, n_poses=48, grid=32, theta_range_rad=0.0
     from dataclasses import replace
 
     pitch = model.pitch_mm
-    plain = replace(model, residual_map=None) if model.residual_map is not None else model
+    plain = model
+    if model.residual_map is not None:
+        # outside its maps a calibrated model is the plain one, at the plain one's noise
+        before = model.residual_map.info.get("residual_rms_before_v", {})
+        noise = [max(float(before.get(c, n)), n) for c, n in zip(model.channels, model.noise_v, strict=True)]
+        plain = replace(model, residual_map=None, noise_v=np.array(noise))
     rng = np.random.default_rng(seed)
     lay = model.layout
     poses = np.column_stack(
@@ -289,13 +294,14 @@ def find_symmetry(model, *, sigmas=3.0, n_poses=48, grid=32, theta_range_rad=0.0
 def _maps_break(model, sym, sigmas, rng, n=48):
     """True where the model with its maps tells lattice twins apart inside the maps."""
     rm = model.residual_map
-    lo = rm.origin_mm.max(axis=0) + 2 * rm.step_mm
-    hi = rm.origin_mm.min(axis=0) + (np.array(rm.coef.shape[2:]) - 3) * rm.step_mm
-    # platen poses whose sensors lie in their maps, both at p and at its twin p + a
     s_xy = np.array([[s.x_mm, s.y_mm] for s in model.layout.sensors])
+    # platen poses (heading 0) whose every sensor lies in its own map (world frame), both at
+    # p and at its twin p + a
+    lo = (rm.origin_mm + 2 * rm.step_mm - s_xy).max(axis=0)
+    hi = (rm.origin_mm + (np.array(rm.coef.shape[2:]) - 3) * rm.step_mm - s_xy).min(axis=0)
     a = np.array(sym.basis_mm[0])
-    lo_p = lo - s_xy.min(axis=0) + np.maximum(-a, 0)
-    hi_p = hi - s_xy.max(axis=0) - np.maximum(a, 0)
+    lo_p = lo + np.maximum(-a, 0)
+    hi_p = hi - np.maximum(a, 0)
     if np.any(hi_p <= lo_p):
         return False
     poses = np.column_stack([rng.uniform(lo_p[0], hi_p[0], n), rng.uniform(lo_p[1], hi_p[1], n), np.zeros(n)])
