@@ -280,3 +280,38 @@ def test_unwrap_counts_on_the_lattice(models, tmp_path):
             assert d.max() < 1e-9
         else:
             assert d.max() > 20
+
+
+@pytest.fixture(scope="module")
+def field_model(models):
+    out = models["dir"] / "crossed_field.json"
+    _run(
+        "calibrate",
+        "--reference",
+        SD / "crossed_raster.parquet",
+        "--kind",
+        "field",
+        "--model",
+        models["crossed"],
+        "--map-step-mm",
+        1,
+        "-o",
+        out,
+    )
+    return out
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_field_maps_loaded_keep_the_twin_out(solver, field_model, tmp_path):
+    """With field maps (the magnets' errors tell twins apart inside them) the circle enters
+    the maps from the plain model's area: no twin, no valid sample more than 1 mm off."""
+    doc = json.loads(Path(field_model).read_text())
+    assert doc["symmetry"]["broken_by_maps"] is True
+    out = tmp_path / "t.parquet"
+    log = SD / "crossed_circle.parquet"
+    _run("estimate", log, "--model", field_model, "--solver", solver, "--dof", 3, "-o", out)
+    e, valid, flags, _ = _errors(out, log)
+    assert valid.mean() >= 0.98
+    assert e[valid].max() < 1.0
+    inside = valid & ((flags & 8) == 0)
+    assert np.sqrt(np.mean(e[inside] ** 2)) < 0.04  # the maps at work: ~19 um against ~105 um
