@@ -33,9 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import FormatError, InputError, ModelError
+from .flags import F_OUTSIDE_TABLE
 from .io.log import LOG_FORMAT, Log
 from .layout import Layout
-from .solvers.common import F_OUTSIDE_TABLE  # flag bit 64, shared with the solvers
 
 __all__ = [
     "CalTable",

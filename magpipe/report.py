@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import GateFailed, InputError
+from .flags import F_OUTSIDE_MAP
 
 __all__ = [
     "report",
@@ -57,8 +58,7 @@ TRAJ_READ = (
     "valid",
     "nis",
 )
-OPTIONAL_READ = ("flags",)  # bitmask of magpipe.solvers.common F_*; absent in older files read as 0
-F_OUTSIDE_MAP = 8  # = magpipe.solvers.common.F_OUTSIDE_MAP (not imported: that module needs numba)
+OPTIONAL_READ = ("flags",)  # bitmask of magpipe.flags F_*; absent in older files read as 0
 INSIDE_MAPS = "valid samples with every sensor inside its field map (flag 8 clear)"
 _SCALE = {"x": 1e3, "y": 1e3, "theta": 1e6}  # mm -> um, rad -> urad
 _UNIT = {"x": "um", "y": "um", "theta": "urad"}

@@ -57,7 +57,7 @@ def test_faults_do_not_break_any_solver(solver, faulty, model_path):
     # never a NaN pose marked valid
     assert np.all(np.isfinite(tr["x_mm"][valid])) and np.all(np.isfinite(tr["y_mm"][valid]))
     # during the blackout nothing can be measured
-    assert not valid[faulty["black"]].any() or solver in ("ekf", "ukf")
+    assert not valid[faulty["black"]].any()
     err = np.hypot(tr["x_mm"] - lg.reference["x_mm"], tr["y_mm"] - lg.reference["y_mm"])
     bound = rms_bound(crlb_std(model, lg.reference["x_mm"], lg.reference["y_mm"]))
     after = lg.t_s > 6.5

@@ -355,9 +355,7 @@ def _field(
         jac_out[ci, 0] = wx * ws[1, si, 0] + wy * ws[1, si, 1] + gz * ws[1, si, 2]
         jac_out[ci, 1] = wx * ws[2, si, 0] + wy * ws[2, si, 1] + gz * ws[2, si, 2]
         # d(w)/d(theta) = (-wy, wx): the axis turns with the platen
-        jac_out[ci, 2] = (
-            -wy * ws[0, si, 0] + wx * ws[0, si, 1] + wx * gth_x + wy * gth_y + gz * gth_z
-        )
+        jac_out[ci, 2] = -wy * ws[0, si, 0] + wx * ws[0, si, 1] + wx * gth_x + wy * gth_y + gz * gth_z
 
 
 @njit(cache=True, error_model="numpy", fastmath=True)

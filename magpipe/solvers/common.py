@@ -10,6 +10,15 @@ import numpy as np
 from numba import njit
 
 from ..field.kernels import predict_m
+from ..flags import (  # noqa: F401  (the flag bits live in their own module; used here as C.F_*)
+    F_ACQUIRED,
+    F_AMBIGUOUS,
+    F_OUTSIDE_MAP,
+    F_OUTSIDE_TABLE,
+    F_PERIOD_UNCERTAIN,
+    F_PREDICTED,
+    F_REJECTED,
+)
 
 # settings indices
 S_DOF = 0
@@ -59,15 +68,6 @@ O_NIS = 10
 O_AMP_A = 11
 O_AMP_B = 12
 N_OUT = 13
-
-# flags (bitmask in O_FLAGS)
-F_ACQUIRED = 1  # solved by global acquisition (start, or after a failed check)
-F_AMBIGUOUS = 2  # another distinct pose fits the readings as well within the noise
-F_PREDICTED = 4  # too few channels: pose propagated, not measured
-F_OUTSIDE_MAP = 8  # a sensor lay outside its residual map
-F_PERIOD_UNCERTAIN = 16  # the period count across a gap may be off
-F_REJECTED = 32  # a channel's reading was rejected as an outlier
-F_OUTSIDE_TABLE = 64  # a calibration table could not correct this sample (outside or empty cell)
 
 # event counters (int64 array)
 E_REACQUIRED = 0
