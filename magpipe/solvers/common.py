@@ -489,27 +489,49 @@ def acquire_ws(
         for i in range(3):
             ref_pose[q, i] = pose[i]
         ref_d[q] = np.hypot(pose[0] - center_x, pose[1] - center_y) + 100.0 * abs(pose[2] - theta_fixed)
-    c_min = np.inf
-    for q in range(n_keep):
-        c_min = min(c_min, ref_cost[q])
+    # the best fit; of fits alike, the one nearest the centre where it is a look-alike (a pose
+    # a quarter of the look-alike distance or more away: another period cell, not a nearby
+    # local minimum, where the lower cost decides), the best of the candidates that found it
     b = 0
-    for q in range(n_keep):
-        if ref_cost[q] <= c_min + CHI2_TIE and (ref_d[q] < ref_d[b] or ref_cost[b] > c_min + CHI2_TIE):
+    for q in range(1, n_keep):
+        if ref_cost[q] < ref_cost[b]:
             b = q
+    c_min = ref_cost[b]
+    near = b
+    for q in range(n_keep):
+        if ref_cost[q] <= c_min + CHI2_TIE and ref_d[q] < ref_d[near]:
+            near = q
+    far = 0.25 * lookalike_mm(st)
+    if _separation(ref_pose, near, b, st) > far:
+        b = near
+        for q in range(n_keep):
+            if ref_cost[q] < ref_cost[b] and _separation(ref_pose, q, near, st) <= far:
+                b = q
     for i in range(3):
         best_pose[i] = ref_pose[b, i]
     ambiguous = False
     for q in range(n_keep):
         if q == b or not ref_cost[q] <= c_min + CHI2_TIE:
             continue
-        dx = ref_pose[q, 0] - ref_pose[b, 0]
-        dy = ref_pose[q, 1] - ref_pose[b, 1]
-        sx, sy = lattice_fold(dx, dy, st)
-        dth = abs(ref_pose[q, 2] - ref_pose[b, 2]) * 100.0
-        distinct = np.hypot(dx - sx, dy - sy) > pitch / 20.0 or dth > pitch / 20.0
-        if distinct and ref_d[q] < ref_d[b] + decide_mm:
+        if _distinct(ref_pose, q, b, st, pitch) and ref_d[q] < ref_d[b] + decide_mm:
             ambiguous = True
     return ref_cost[b], ambiguous
+
+
+@njit(cache=True, inline="always")
+def _separation(poses, q, b, st):
+    """Distance (mm) of candidate poses q and b modulo the readings' symmetry lattice, theta
+    counted as 100 mm x rad (the larger of the two)."""
+    dx = poses[q, 0] - poses[b, 0]
+    dy = poses[q, 1] - poses[b, 1]
+    sx, sy = lattice_fold(dx, dy, st)
+    return max(np.hypot(dx - sx, dy - sy), abs(poses[q, 2] - poses[b, 2]) * 100.0)
+
+
+@njit(cache=True, inline="always")
+def _distinct(poses, q, b, st, pitch):
+    """True where candidate poses q and b are different poses: farther apart than pitch/20."""
+    return _separation(poses, q, b, st) > pitch / 20.0
 
 
 @njit(cache=True)
