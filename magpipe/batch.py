@@ -29,6 +29,7 @@ from pathlib import Path
 
 from .errors import GateFailed, InputError, MagpipeError
 from .manifest import RunSpec, read_manifest
+from .report import GATE_METRICS, check_gate
 
 __all__ = [
     "batch",
@@ -47,7 +48,6 @@ __all__ = [
 BATCH_FORMAT = "magpipe.batch/1"
 RUN_FORMAT = "magpipe.batch-run/1"
 TRAJECTORY, REPORT, REPORT_JSON, RUN_JSON = "trajectory.parquet", "report.parquet", "summary.json", "run.json"
-GATE_METRICS = ("max", "rmse", "p95", "p99")
 _NO_DASK = "magpipe batch needs dask.distributed: pip install 'magpipe[dask]'"
 _AXES = {"x": "um", "y": "um", "theta": "urad"}
 # the summary's columns and Arrow types: one row a run
@@ -346,11 +346,8 @@ def _check_options(specs, manifest, workers, scheduler, fail_above_um, metric):
             ) from None
     if workers is not None and (int(workers) != workers or workers < 1):
         raise InputError(f"--workers must be a positive integer; got {workers}")
-    if metric not in GATE_METRICS:
-        raise InputError(f"--metric must be one of {', '.join(GATE_METRICS)}; got {metric!r}")
+    check_gate(metric, fail_above_um)
     if fail_above_um is not None:
-        if not (math.isfinite(fail_above_um) and fail_above_um > 0):
-            raise InputError(f"--fail-above-um must be a positive number; got {fail_above_um}")
         for s in specs:
             if s.reference is None:
                 raise InputError(

@@ -42,6 +42,29 @@ class Real(click.FloatRange):
 POSITIVE = Real(0, min_open=True)  # > 0
 NONNEG = Real(0)  # >= 0
 FINITE = Real()
+
+
+def gate_options(what=""):
+    """The report gate's pair of options, ``--fail-above-um`` and ``--metric`` (exit code 3)."""
+
+    def deco(f):
+        f = click.option(
+            "--metric",
+            type=click.Choice(["max", "rmse", "p95", "p99"]),
+            default="max",
+            show_default=True,
+            help="Error statistic that --fail-above-um gates.",
+        )(f)
+        return click.option(
+            "--fail-above-um",
+            type=POSITIVE,
+            default=None,
+            help=f"Exit with code 3 when the --metric error of x or y{what} exceeds this, um.",
+        )(f)
+
+    return deco
+
+
 SEED = click.IntRange(0, 2**63 - 1)
 
 

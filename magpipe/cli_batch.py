@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .cli import POSITIVE, _say, main
+from .cli import _say, gate_options, main
 
 
 def _progress(rec, done, total, failed):
@@ -41,19 +41,7 @@ def _progress(rec, done, total, failed):
     help="Use a running dask scheduler instead, e.g. tcp://scheduler-host:8786.",
 )
 @click.option("--force", is_flag=True, help="Redo the runs whose outputs are up to date.")
-@click.option(
-    "--fail-above-um",
-    type=POSITIVE,
-    default=None,
-    help="Exit with code 3 when the --metric error of x or y of any run exceeds this, um.",
-)
-@click.option(
-    "--metric",
-    type=click.Choice(["max", "rmse", "p95", "p99"]),
-    default="max",
-    show_default=True,
-    help="Error statistic that --fail-above-um gates.",
-)
+@gate_options(" of any run")
 def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
     """Run a manifest's estimates and reports on dask.distributed, one summary for all.
 

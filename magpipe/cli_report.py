@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from .cli import POSITIVE, Real, _say, main
+from .cli import POSITIVE, Real, _say, gate_options, main
 from .errors import GateFailed
 
 
@@ -69,19 +69,7 @@ from .errors import GateFailed
     help="The sensors' own reading noise for the Cramer-Rao bound, mV (default: the noise "
     "the estimate assumed, which includes a model's residual error).",
 )
-@click.option(
-    "--fail-above-um",
-    type=Real(0),
-    default=None,
-    help="Exit with code 3 when the --metric error of x or y exceeds this, um.",
-)
-@click.option(
-    "--metric",
-    type=click.Choice(["max", "rmse", "p95", "p99"]),
-    default="max",
-    show_default=True,
-    help="Error statistic that --fail-above-um gates.",
-)
+@gate_options()
 def report(
     trajectories,
     reference,

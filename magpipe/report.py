@@ -481,6 +481,14 @@ def _bound_model(model, run, model_path):
 # -- the entry point -------------------------------------------------------------------------
 
 
+def check_gate(metric, fail_above_um):
+    """Raise InputError where the gate's statistic or threshold cannot be right."""
+    if metric not in GATE_METRICS:
+        raise InputError(f"--metric must be one of {', '.join(GATE_METRICS)}; got {metric!r}")
+    if fail_above_um is not None and not (math.isfinite(fail_above_um) and fail_above_um > 0):
+        raise InputError(f"--fail-above-um must be a positive number; got {fail_above_um}")
+
+
 def report(
     trajectories,
     output,
@@ -524,11 +532,8 @@ def report(
         raise InputError("give at least one trajectory")
     if noise_mv is not None and not (math.isfinite(noise_mv) and noise_mv > 0):
         raise InputError(f"--noise-mv must be a positive number; got {noise_mv}")
-    if metric not in GATE_METRICS:
-        raise InputError(f"metric must be one of {', '.join(GATE_METRICS)}; got {metric!r}")
+    check_gate(metric, fail_above_um)
     if fail_above_um is not None:
-        if not (math.isfinite(fail_above_um) and fail_above_um > 0):
-            raise InputError(f"--fail-above-um must be a positive number; got {fail_above_um}")
         if reference is None:
             raise InputError(
                 "--fail-above-um gates the accuracy, which needs a reference (--reference LOG.parquet)"
