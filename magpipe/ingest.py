@@ -25,36 +25,25 @@ and the output appears only when the whole input was good (temp file + rename).
 
 from __future__ import annotations
 
-import contextlib
-import io
 import math
-import os
-import shutil
-import sys
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .atomic import check_not_input
-from .errors import FormatError, InputError
-from .io.csv import CsvSource, to_float
+from .errors import InputError
 from .io.log import REFERENCE, LogWriter
-from .io.mcap_raw import LOG_TIME, MAGIC, McapSource
+from .io.mcap_raw import LOG_TIME
+from .io.parquet_raw import first_line
+from .io.raw_open import open_source
+from .io.timing import Timing, epoch_offset, seconds, shift
 from .layout import load_layout
 
 __all__ = ["ingest", "IngestResult", "TIME_NAMES", "TIME_UNITS"]
 
 TIME_NAMES = ("t_s", "t", "time", "timestamp")
 TIME_UNITS = {"s": 1, "ms": 10**3, "us": 10**6, "µs": 10**6, "μs": 10**6, "ns": 10**9}
-_HEAD_BYTES = 1 << 16
-_COMPRESSED = {
-    b"\x1f\x8b": ("gzip", "gunzip -c"),
-    b"\x28\xb5\x2f\xfd": ("zstd", "zstd -dc"),
-    b"\xfd7zXZ\x00": ("xz", "xz -dc"),
-    b"BZh": ("bzip2", "bzip2 -dc"),
-}
 
 
 @dataclass(frozen=True)
@@ -203,7 +192,7 @@ def ingest(
             raise InputError(f"--time-col {time_col} and --map t_s={mapped} disagree; give one")
         time_col = mapped
     check_not_input(output, [raw])
-    with _open_source(raw, topic) as src:
+    with open_source(raw, topic) as src:
         plan = _plan(src, layout, explicit, time_col)
         return _run(src, plan, layout, output, unit, scale, batch_rows, topic)
 
@@ -266,199 +255,6 @@ def _parse_mapping(mapping, layout):
             raise InputError(f"--map {key}: mapped twice ({out[key]} and {value})")
         out[key] = value
     return out
-
-
-# -- opening the input -----------------------------------------------------------------------
-
-
-class _Prefixed(io.RawIOBase):
-    """A stream that replays the bytes already read for sniffing, then the rest."""
-
-    def __init__(self, head, rest):
-        self._head, self._rest = memoryview(head), rest
-
-    def readable(self):
-        return True
-
-    def readinto(self, buf):
-        if self._head.nbytes:
-            n = min(len(buf), self._head.nbytes)
-            buf[:n] = self._head[:n]
-            self._head = self._head[n:]
-            return n
-        data = self._rest.read(len(buf))
-        buf[: len(data)] = data
-        return len(data)
-
-
-def _read_head(stream, label):
-    parts, have = [], 0
-    while have < _HEAD_BYTES:
-        try:
-            chunk = stream.read(_HEAD_BYTES - have)
-        except OSError as exc:
-            raise InputError(f"cannot read ({exc.strerror or exc})", path=label) from None
-        if isinstance(chunk, str):
-            raise InputError("expected a binary stream, got text", path=label)
-        if not chunk:
-            break
-        parts.append(chunk)
-        have += len(chunk)
-    return b"".join(parts)
-
-
-def _stdin():
-    stream = getattr(sys.stdin, "buffer", None) or sys.stdin
-    if stream is None:
-        raise InputError("no standard input", path="<stdin>")
-    try:
-        tty = sys.stdin.isatty()
-    except (AttributeError, ValueError, OSError):
-        tty = False
-    if tty:
-        raise InputError("standard input is a terminal; pipe a log in or give its path", path="<stdin>")
-    return stream
-
-
-@contextlib.contextmanager
-def _open_source(raw, topic):
-    """Yield the source (CSV, Parquet or MCAP) that ``raw``'s first bytes announce."""
-    label = "<stdin>" if str(raw) == "-" else str(raw)
-    with contextlib.ExitStack() as stack:
-        if label == "<stdin>":
-            stream, size, path = _stdin(), None, None
-        else:
-            try:
-                stream = stack.enter_context(open(raw, "rb"))  # noqa: SIM115
-            except FileNotFoundError:
-                raise FormatError("no such file", path=label) from None
-            except IsADirectoryError:
-                raise FormatError("is a folder; expected a CSV, Parquet or MCAP file", path=label) from None
-            except OSError as exc:
-                raise InputError(f"cannot read ({exc.strerror or exc})", path=label) from None
-            seekable = stream.seekable()
-            size = os.fstat(stream.fileno()).st_size if seekable else None
-            path = str(raw) if seekable else None
-        head = _read_head(stream, label)
-        eof = len(head) < _HEAD_BYTES
-        rest = stream if path is None else None  # a pipe: replay the head, then the rest
-        if head.startswith(b"PAR1"):
-            if rest is not None:
-                spool = stack.enter_context(tempfile.TemporaryFile())  # Parquet needs seeks
-                try:
-                    spool.write(head)
-                    shutil.copyfileobj(rest, spool, 1 << 20)
-                    spool.seek(0)
-                except OSError as exc:
-                    raise InputError(
-                        f"cannot buffer standard input in a temp file ({exc.strerror or exc})", path=label
-                    ) from None
-            yield _ParquetSource(label, path or spool)
-        elif head.startswith(MAGIC):
-            if rest is None:
-                stream.seek(0)
-            else:
-                stream = io.BufferedReader(_Prefixed(head, rest), 1 << 20)
-            yield McapSource(label, stream, size, topic)
-        else:
-            for magic, (name, cmd) in _COMPRESSED.items():
-                if head.startswith(magic):
-                    raise FormatError(
-                        f"{name}-compressed; decompress it first, e.g. {cmd} FILE | magpipe ingest - ...",
-                        path=label,
-                    )
-            if head.startswith(b"PK\x03\x04"):
-                raise FormatError("a zip archive (or a spreadsheet); export it as CSV first", path=label)
-            source = path or io.BufferedReader(_Prefixed(head, rest), 1 << 20)
-            yield CsvSource(label, source, head, eof)
-
-
-class _ParquetSource:
-    """A raw Parquet file with numeric columns, read in batches with pyarrow."""
-
-    format = "parquet"
-
-    def __init__(self, label, source):
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-
-        self.label = label
-        try:
-            self._pf = pq.ParquetFile(source)
-            schema = self._pf.schema_arrow
-        except (pa.ArrowException, OSError, ValueError, TypeError, IndexError) as exc:
-            raise FormatError(f"not a readable Parquet file ({_first_line(exc)})", path=label) from None
-        self.names = list(schema.names)
-        self._types = {f.name: f.type for f in schema}
-
-    def where(self, row):
-        return ""
-
-    def native_unit(self, name):
-        import pyarrow as pa
-
-        t = self._types.get(name)
-        if t is not None and (pa.types.is_timestamp(t) or pa.types.is_duration(t)):
-            return t.unit
-        return None
-
-    def _check_type(self, name):
-        import pyarrow as pa
-
-        t = self._types[name]
-        if pa.types.is_dictionary(t):
-            t = t.value_type
-        if (
-            pa.types.is_integer(t)
-            or pa.types.is_floating(t)
-            or pa.types.is_decimal(t)
-            or pa.types.is_timestamp(t)
-            or pa.types.is_duration(t)
-            or pa.types.is_string(t)
-            or pa.types.is_large_string(t)
-        ):
-            return
-        raise FormatError(f"expected a numeric column; got {t}", path=self.label, column=name)
-
-    def _convert(self, arr, rows, name):
-        import pyarrow as pa
-        import pyarrow.compute as pc
-
-        if pa.types.is_dictionary(arr.type):
-            arr = arr.dictionary_decode()
-        t = arr.type
-        if pa.types.is_string(t) or pa.types.is_large_string(t):
-            return to_float(arr, rows, name, self.label)
-        if pa.types.is_timestamp(t) or pa.types.is_duration(t):
-            arr = pc.cast(arr, pa.int64())
-        elif not pa.types.is_integer(arr.type):
-            arr = pc.cast(arr, pa.float64())
-        return arr.to_numpy(zero_copy_only=False)  # ints stay ints (time precision); nulls NaN
-
-    def batches(self, wanted, batch_rows=65536, required=()):
-        import pyarrow as pa
-
-        wanted = list(dict.fromkeys(wanted))
-        for name in wanted:
-            self._check_type(name)
-        done = 0
-        try:
-            for batch in self._pf.iter_batches(batch_size=batch_rows, columns=wanted):
-                n = batch.num_rows
-                rows = np.arange(done + 1, done + n + 1, dtype=np.int64)
-                by_name = dict(zip(batch.schema.names, batch.columns, strict=True))
-                cols = {c: self._convert(by_name[c], rows, c) for c in wanted}
-                done += n
-                yield rows, cols
-        except (pa.ArrowException, OSError, ValueError, TypeError, IndexError, KeyError) as exc:
-            if isinstance(exc, InputError):
-                raise
-            raise FormatError(f"damaged Parquet data ({_first_line(exc)})", path=self.label) from None
-
-
-def _first_line(exc):
-    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    return text if len(text) <= 100 else text[:97] + "..."
 
 
 # -- which source column feeds which output column -------------------------------------------
@@ -583,84 +379,6 @@ def _join(rows_parts, col_parts):
     return (np.concatenate(rows_parts), {k: np.concatenate([c[k] for c in col_parts]) for k in col_parts[0]})
 
 
-def _seconds(t, div):
-    """Times in seconds (float64) from values in units of 1/div s; integers split exactly."""
-    if t.dtype.kind in "iu":
-        if div == 1:
-            return t.astype(np.float64)
-        q, r = np.divmod(t, div)
-        return q.astype(np.float64) + r.astype(np.float64) / div
-    t = t.astype(np.float64, copy=False)
-    return t / div if div != 1 else t
-
-
-EPOCH_MIN_S = 1e6  # a first time this large (11.6 days) is an epoch timestamp, not a run's clock
-
-
-def _epoch_offset(traw, div):
-    """Whole seconds to subtract from raw times (units 1/div s) whose first value is an epoch."""
-    first = traw[0]
-    if not np.isfinite(first) or abs(first) < EPOCH_MIN_S * div:
-        return None
-    if traw.dtype.kind in "iu":
-        return int(first) // div
-    return math.floor(float(first) / div)
-
-
-def _shift(traw, offset, div):
-    """Raw times minus ``offset`` seconds, exactly for integer times."""
-    if not offset:
-        return traw
-    if traw.dtype.kind == "u":  # unsigned would wrap below the offset and pass the order check
-        traw = traw.astype(np.int64) if traw.max() < 2**63 else traw.astype(np.float64)
-    if traw.dtype.kind in "iu":
-        return traw - np.int64(offset * div)
-    return traw - float(offset) * div
-
-
-class _Timing:
-    """Streaming statistics of the sample intervals: median, jitter, gaps."""
-
-    SETTLE = 1000  # intervals the median is taken over
-
-    def __init__(self):
-        self.buf, self.have = [], 0
-        self.interval = None
-        self.n_gaps = self.n_ok = 0
-        self.max_gap = -math.inf
-        self.sq = 0.0
-
-    def add(self, dt):
-        if self.interval is None:
-            self.buf.append(dt)
-            self.have += len(dt)
-            if self.have >= self.SETTLE:
-                self._settle()
-        elif len(dt):
-            self._count(dt)
-
-    def _settle(self):
-        d = np.concatenate(self.buf) if self.buf else np.empty(0)
-        self.buf = []
-        self.interval = float(np.median(d)) if len(d) else math.nan
-        if len(d):
-            self._count(d)
-
-    def _count(self, dt):
-        self.max_gap = max(self.max_gap, float(dt.max()))
-        gap = dt > 2 * self.interval
-        self.n_gaps += int(gap.sum())
-        dev = dt[~gap] - self.interval
-        self.sq += float(dev @ dev)
-        self.n_ok += len(dev)
-
-    def finish(self):
-        if self.interval is None:
-            self._settle()
-        jitter = math.sqrt(self.sq / self.n_ok) if self.n_ok else math.nan
-        return self.interval, jitter, (self.max_gap if self.n_ok or self.n_gaps else math.nan), self.n_gaps
-
-
 def _num(v):
     return str(int(v)) if np.asarray(v).dtype.kind in "iu" else repr(float(v))
 
@@ -721,7 +439,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
         source_meta["topic"] = topic
     nan_counts = np.zeros(len(layout.channels), dtype=np.int64)
     last_t, last_raw, t_first, rows_done = -np.inf, None, math.nan, 0
-    offset, timing = None, _Timing()
+    offset, timing = None, Timing()
     batches = src.batches(plan.wanted, batch_rows, required=(plan.time,))
     try:
         # Parquet encoding releases the GIL: write batch k while batch k+1 is parsed.
@@ -730,11 +448,11 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
             for rows, cols in _rebatch(batches, batch_rows):
                 traw = cols[plan.time]
                 if not rows_done:
-                    offset = _epoch_offset(traw, div)
+                    offset = epoch_offset(traw, div)
                     if offset is not None:
                         source_meta["time"]["epoch_offset_s"] = offset
                         writer.set_meta(epoch_offset_s=offset, source=source_meta)
-                t = _seconds(_shift(traw, offset, div), div)
+                t = seconds(shift(traw, offset, div), div)
                 _check_time(t, traw, rows, last_t, last_raw, plan.time_name, src)
                 timing.add(np.diff(t) if not rows_done else np.diff(t, prepend=last_t))
                 readings = np.empty((len(t), len(plan.channels)))
@@ -764,7 +482,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
         raise
     except OSError as exc:  # the reader turns its own OSErrors into FormatError: this is output
         raise InputError(
-            f"cannot write the output ({exc.strerror or _first_line(exc)})", path=output
+            f"cannot write the output ({exc.strerror or first_line(exc)})", path=output
         ) from None
     finally:
         batches.close()
