@@ -1,10 +1,11 @@
-"""The ``batch`` command (registered on :data:`magpipe.cli.main`): a thin layer over magpipe.batch."""
+"""The ``batch`` command: a thin layer over :func:`magpipe.batch.batch`."""
 
 from __future__ import annotations
 
 import click
 
-from .cli import _say, gate_options, main
+from .command import command
+from .options import FILE, FOLDER, gate_options, say
 
 
 def _progress(rec, done, total, failed):
@@ -13,19 +14,19 @@ def _progress(rec, done, total, failed):
         what = f"ok in {rec.get('wall_s') or 0:.1f} s"
     else:
         what = f"FAILED: {rec['error']}"
-    _say(
+    say(
         f"[{done:>{width}}/{total}] {rec['label']}: {what}" + (f" ({failed} failed so far)" if failed else "")
     )
 
 
-@main.command()
-@click.argument("manifest", type=click.Path(dir_okay=False))
+@command()
+@click.argument("manifest", type=FILE)
 @click.option(
     "-o",
     "--output",
     "outdir",
     required=True,
-    type=click.Path(file_okay=False),
+    type=FOLDER,
     help="OUTDIR: a folder per run (OUTDIR/<label>/) and summary.parquet, summary.json.",
 )
 @click.option(
@@ -50,8 +51,8 @@ def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
     Runs whose inputs and options are unchanged since their outputs were written are
     skipped. Exit 1 when a run failed, 3 when the gate failed.
     """
-    from .batch import batch as run
-    from .errors import MagpipeError
+    from ..batch import batch as run
+    from ..errors import MagpipeError
 
     try:
         res = run(
@@ -63,7 +64,7 @@ def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
             fail_above_um=fail_above_um,
             metric=metric,
             progress=_progress,
-            note=_say,
+            note=say,
         )
     except MagpipeError as exc:
         if getattr(exc, "result", None) is not None:
@@ -74,4 +75,4 @@ def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
 
 def _finish(res):
     click.echo(res.table())
-    _say(f"summary: {res.outputs['summary']}, {res.outputs['json']}")
+    say(f"summary: {res.outputs['summary']}, {res.outputs['json']}")

@@ -1,42 +1,22 @@
-"""CLI commands `calibrate` and `apply-cal` (thin layers over magpipe.calibrate and magpipe.fieldmap)."""
+"""The ``calibrate`` and ``apply-cal`` commands: thin layers over magpipe.calibrate and magpipe.fieldmap."""
 
 from __future__ import annotations
 
 import click
 
-from .cli import POSITIVE, _say, main
-
-
-def _smooth(value):
-    if value == "auto":
-        return "auto"
-    try:
-        v = float(value)
-    except ValueError:
-        raise click.BadParameter(f"expected a number or auto; got {value!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise click.BadParameter(f"must be a finite positive number; got {value!r}")
-    return v
+from .command import command
+from .options import FILE, POSITIVE, file_option, output_option, positive_or_auto, say
 
 
 def _map_step(ctx, param, value):
-    if value == "auto":
-        return "auto"
-    try:
-        v = float(value)
-    except ValueError:
-        raise click.BadParameter(f"expected a number of mm or auto; got {value!r}") from None
-    if not (v > 0 and v != float("inf")):
-        raise click.BadParameter(f"must be a finite positive number; got {value!r}")
-    return v
+    return positive_or_auto(value, "a number of mm")
 
 
-@main.command()
-@click.argument("traj", required=False, type=click.Path(dir_okay=False))
-@click.option(
+@command()
+@click.argument("traj", required=False, type=FILE)
+@file_option(
     "--reference",
     required=True,
-    type=click.Path(dir_okay=False),
     help="The log (with reference columns) the trajectory was estimated from.",
 )
 @click.option(
@@ -71,10 +51,9 @@ def _map_step(ctx, param, value):
     help="lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
     "edge value); both set flag 64.",
 )
-@click.option(
+@file_option(
     "--model",
     "model_path",
-    type=click.Path(dir_okay=False),
     default=None,
     help="field: the model JSON to add residual maps to.",
 )
@@ -92,13 +71,7 @@ def _map_step(ctx, param, value):
     show_default=True,
     help="field: curvature penalty weight (relative to the data), or auto (chosen by held-out residual).",
 )
-@click.option(
-    "-o",
-    "--output",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="lut: table Parquet to write; field: model JSON to write.",
-)
+@output_option("lut: table Parquet to write; field: model JSON to write.")
 def calibrate(
     traj,
     reference,
@@ -119,8 +92,8 @@ def calibrate(
     lut:   magpipe calibrate TRAJ.parquet --reference LOG.parquet -o CAL.parquet
     field: magpipe calibrate --reference LOG.parquet --kind field --model M.json -o M2.json
     """
-    from .atomic import check_outputs
-    from .calibrate import calibrate as run
+    from ..atomic import check_outputs
+    from ..calibrate import calibrate as run
 
     if kind == "lut" and traj is None:
         raise click.UsageError(
@@ -141,19 +114,18 @@ def calibrate(
         outside=outside,
         model=model_path,
         map_step_mm=map_step_mm,
-        smooth=_smooth(smooth),
+        smooth=positive_or_auto(smooth),
     )
     if kind == "field" and traj is not None:
-        _say(f"note: --kind field fits the maps at the reference poses; {traj} is not used")
-    _say(res.summary())
+        say(f"note: --kind field fits the maps at the reference poses; {traj} is not used")
+    say(res.summary())
 
 
-@main.command("apply-cal")
-@click.argument("traj", type=click.Path(dir_okay=False))
-@click.option(
+@command("apply-cal")
+@click.argument("traj", type=FILE)
+@file_option(
     "--caltable",
     required=True,
-    type=click.Path(dir_okay=False),
     help="Calibration table written by `calibrate --kind lut`.",
 )
 @click.option(
@@ -168,18 +140,12 @@ def calibrate(
     is_flag=True,
     help="Apply even to a run of another model or layout, or an already corrected one.",
 )
-@click.option(
-    "-o",
-    "--output",
-    required=True,
-    type=click.Path(dir_okay=False),
-    help="Corrected trajectory Parquet to write.",
-)
+@output_option("Corrected trajectory Parquet to write.")
 def apply_cal(traj, caltable, outside, force, output):
     """Correct a trajectory with a calibration table (bilinear, never extrapolated)."""
-    from .atomic import check_outputs
-    from .calibrate import apply_cal as run
+    from ..atomic import check_outputs
+    from ..calibrate import apply_cal as run
 
     check_outputs({output: ".parquet"})
     res = run(traj, caltable, output, outside=outside, force=force)
-    _say(res.summary())
+    say(res.summary())
