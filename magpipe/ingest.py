@@ -34,7 +34,6 @@ import numpy as np
 from .atomic import check_not_input
 from .errors import InputError
 from .io.log import REFERENCE, LogWriter
-from .io.mcap_raw import LOG_TIME
 from .io.parquet_raw import first_line
 from .io.raw_open import open_source
 from .io.timing import Timing, epoch_offset, seconds, shift
@@ -151,6 +150,7 @@ def ingest(
     scale=1.0,
     batch_rows=200_000,
     topic=None,
+    max_ref_gap_ms=None,
 ):
     """Read a raw Hall log and write it as a canonical log; return an :class:`IngestResult`.
 
@@ -164,8 +164,10 @@ def ingest(
         The log file to write (``-``: standard output).  Never the input.
     mapping : dict or iterable of "NAME=COLUMN", optional
         Channel or reference name (or ``t_s``) -> source column or field.
-    time_col : str, optional
-        The time column; default ``t_s``, ``t``, ``time`` or ``timestamp``.
+    time_col : str or list of str, optional
+        The time column; default ``t_s``, ``t``, ``time`` or ``timestamp``.  MCAP: a field
+        path, ``TOPIC:FIELD`` for one topic (one per topic), a stamp (``header.stamp``: ``sec``
+        + ``nanosec``) or ``log_time``; default those names, else the log time.
     time_unit : {"s", "ms", "us", "ns"}
         Unit of the time column.
     scale : float
@@ -174,7 +176,12 @@ def ingest(
     batch_rows : int
         Rows per batch: memory stays bounded however long the log.
     topic : str, optional
-        MCAP only: read the messages of this topic only.
+        MCAP only: the topic of the readings (default: the one whose fields are named like the
+        layout's channels, or the topic a mapping names: ``A_x=/hall:data[0]``).
+    max_ref_gap_ms : float, optional
+        MCAP, a reference on another topic: a sample farther than this from a reference
+        message gets NaN reference (counted in the notes); default two sample intervals of the
+        slower topic.
 
     Raises
     ------
@@ -186,15 +193,35 @@ def ingest(
     batch_rows = _check_batch_rows(batch_rows)
     layout = load_layout(layout)
     explicit = _parse_mapping(mapping, layout)
+    time_cols = [] if time_col is None else [time_col] if isinstance(time_col, str) else list(time_col)
     if "t_s" in explicit:
         mapped = explicit.pop("t_s")
-        if time_col is not None and str(time_col) != mapped:
-            raise InputError(f"--time-col {time_col} and --map t_s={mapped} disagree; give one")
-        time_col = mapped
+        if time_cols and time_cols != [mapped]:
+            raise InputError(f"--time-col {time_cols[0]} and --map t_s={mapped} disagree; give one")
+        time_cols = [mapped]
+    gap_s = _check_gap(max_ref_gap_ms)
     check_not_input(output, [raw])
     with open_source(raw, topic) as src:
-        plan = _plan(src, layout, explicit, time_col)
+        if src.format == "mcap":
+            src.max_ref_gap_s = gap_s
+            plan = _Plan(*src.plan(layout, explicit, time_cols, unit))
+        else:
+            if len(time_cols) > 1:
+                raise InputError(f"--time-col given {len(time_cols)} times; one time column, please")
+            plan = _plan(src, layout, explicit, time_cols[0] if time_cols else None)
         return _run(src, plan, layout, output, unit, scale, batch_rows, topic)
+
+
+def _check_gap(max_ref_gap_ms):
+    if max_ref_gap_ms is None:
+        return None
+    try:
+        value = float(max_ref_gap_ms)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not value > 0 or math.isnan(value):
+        raise InputError(f"--max-ref-gap-ms: expected a positive number; got {max_ref_gap_ms!r}")
+    return value / 1e3
 
 
 # -- options ---------------------------------------------------------------------------------
@@ -262,7 +289,7 @@ def _parse_mapping(mapping, layout):
 
 @dataclass
 class _Plan:
-    time: str  # source column of time (or LOG_TIME)
+    time: str  # source column of time
     time_name: str  # how messages call it
     channels: list  # source column per layout channel
     reference: dict  # reference name -> source column
@@ -288,14 +315,12 @@ def _find(name, names):
 
 def _plan(src, layout, explicit, time_col):
     names = src.names
-    noun = "fields" if src.format == "mcap" else "columns"
+    noun = "columns"  # MCAP sources plan for themselves (topics, field paths)
     listing = ", ".join(names)
     listing = f"the {noun} are {listing if len(listing) <= 160 else listing[:157] + '...'}"
 
     if time_col is not None:
         time = _find(str(time_col), names)
-        if time is None and src.format == "mcap" and str(time_col) == "log_time":
-            time = LOG_TIME
         if time is None:
             raise InputError(
                 f"no time {noun[:-1]} {time_col} (--time-col); {listing}",
@@ -304,8 +329,6 @@ def _plan(src, layout, explicit, time_col):
             )
     else:
         time = next((c for c in (_find(n, names) for n in TIME_NAMES) if c), None)
-        if time is None and src.format == "mcap":
-            time = LOG_TIME
         if time is None:
             raise InputError(
                 f"no time {noun[:-1]}: expected one of {', '.join(TIME_NAMES)} "
@@ -349,7 +372,7 @@ def _plan(src, layout, explicit, time_col):
             col = _find(ref, names)
             if col is not None and col not in channels and col != time:
                 reference[ref] = col
-    return _Plan(time, "log_time" if time == LOG_TIME else time, channels, reference)
+    return _Plan(time, time, channels, reference)
 
 
 # -- the batch loop --------------------------------------------------------------------------

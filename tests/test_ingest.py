@@ -166,7 +166,7 @@ def test_mcap_log_time_and_other_channels(tmp_path, data):
     log = read_log(tmp_path / "log.parquet")
     np.testing.assert_allclose(log.t_s, t, rtol=0, atol=1e-9)  # log_time is whole ns
     np.testing.assert_array_equal(log.readings_v, readings)
-    assert result.notes == (f"skipped {N} MCAP messages not in JSON",)
+    assert result.notes == (f"skipped {N} MCAP messages of other topics",)
     assert log.meta["source"]["time"] == {"column": "log_time", "unit": "ns"}
 
 
@@ -187,7 +187,7 @@ def test_mcap_topic_nested_fields_and_map(tmp_path, data):
     assert list(log.reference) == ["x_mm"]
     with pytest.raises(FormatError) as err:
         ingest(raw, "kawato3", out, topic="/nothing")
-    assert str(err.value) == f"{raw}: no JSON messages on topic /nothing; channels seen: none"
+    assert str(err.value) == f"{raw}: no messages on topic /nothing; topics: /hall (json)"
 
 
 def test_map_time_unit_and_scale(tmp_path, data):
@@ -541,7 +541,7 @@ def test_bad_mcap(tmp_path, data):
         (
             msgs(0, {"t_s": 0.0, "A_x": 1}),
             "column A_y: missing channel field A_y (layout "
-            "kawato3); the fields are t_s, A_x; map one with "
+            "kawato3); the fields of topic /hall are t_s, A_x; map one with "
             "--map A_y=FIELD",
         ),
     ]

@@ -1,67 +1,89 @@
-"""Raw MCAP Hall logs: one JSON message per sample, streamed in file order.
+"""Raw MCAP Hall logs: readings on one topic, a reference perhaps on others, streamed in file order.
 
-The accepted shape (``schemas/ingest-mcap.schema.json``): each message on a
-channel whose ``message_encoding`` is ``"json"`` (of one topic, if a topic is
-given) is one sample, a JSON object whose fields are numbers or null::
+Messages are decoded from their own encoding (:mod:`magpipe.io.mcap_decode`: JSON, ROS 2 CDR
+with a ``ros2msg`` or ``ros2idl`` schema, ROS 1, protobuf); one message of the readings topic
+is one sample.
 
-    {"t_s": 0.00125, "A_x": 0.412, "A_y": -0.135, ..., "x_mm": 12.5, "y_mm": 3.0}
+- Fields are reached by path (``data[0]``, ``pose.position.x``, the older ``v.0``); a mapping
+  ``A_x=/hall:data[0]`` names the topic.  Unmapped channels and reference columns are found by
+  name (exact, ignoring case, or as the last part of a path: ``hall.A_x``); without a topic
+  (``--topic`` or in a mapping) the readings topic is the one whose fields are named like the
+  layout's channels.
+- Time: per topic a field (``--time-col [TOPIC:]FIELD``: a number in ``--time-unit``, or a
+  stamp such as ``header.stamp``, ``sec`` + ``nanosec`` read as integer ns), else the first of
+  ``t_s``, ``t``, ``time``, ``timestamp`` the topic has, else the message log time (ns).
+- Reference fields from another topic are interpolated to the readings' times
+  (:mod:`magpipe.io.ref_interp`); farther than ``max_ref_gap_s`` from a reference message
+  (default two sample intervals of the slower topic), NaN, counted in the notes.
+- Messages are read in file order (bounded memory, no reliance on the summary a truncated file
+  lacks); each topic's times must increase.  Other topics are skipped and counted.
 
-- Time: a field (``t_s``, ``t``, ``time`` or ``timestamp``, or the one named by
-  ``--time-col``, in ``--time-unit``); when the first message has none of
-  those, the message's ``log_time`` (integer ns, ``--time-unit`` does not apply).
-- Channels and reference columns: one field each, found by name or mapped
-  (``--map A_x=ch0``).  Nested objects and arrays are reached by a dotted path
-  (``--map A_x=hall.A_x``, ``--map A_x=v.0``).
-- The first message must have every field that is used.  Later, null or an
-  absent field is a missing reading (NaN, counted); a message with none of the
-  channel fields is refused (it is probably from another topic).
-- Messages are read in file order (bounded memory, no reliance on the summary
-  section a truncated file lacks), and that order must be time order.
-- Messages of other encodings are skipped and counted.  A damaged or
-  truncated file is a one-line FormatError.
-
-In errors, "row N" is the N-th JSON message and "column" the field.
+In errors, "row N" is the N-th message of the readings topic and "column" the field.
 """
 
 from __future__ import annotations
 
-import json
+import math
 
 import numpy as np
 
-from ..errors import FormatError
+from ..errors import FormatError, InputError
+from .field_path import format_path, match_path, parse_path, split_topic
+from .mcap_decode import JsonDecoder, decoder_for
+from .mcap_records import MAGIC, Batch, Messages, iter_records
+from .ref_interp import RefTrack
 
 __all__ = ["McapSource", "LOG_TIME", "MAGIC"]
 
-MAGIC = b"\x89MCAP0\r\n"
 LOG_TIME = "(log_time)"  # the pseudo-column of message log times, int64 ns
-_MISSING = object()
+TIME_NAMES = ("t_s", "t", "time", "timestamp")
+REFERENCE = ("x_mm", "y_mm", "theta_rad", "z_mm")
+_STAMPS = (("sec", "nanosec"), ("secs", "nsecs"), ("seconds", "nanos"))
+# message data read ahead to find each topic's first message: at least 4 MB (a topic whose
+# channel is first written later than that is not seen), at most 64 MB
+_AHEAD_MIN_BYTES, _AHEAD_BYTES = 4 << 20, 64 << 20
 
 
-def _flatten(obj, prefix=(), out=None):
-    """Map dotted names to key paths for every leaf of a JSON object."""
-    out = {} if out is None else out
-    items = obj.items() if isinstance(obj, dict) else enumerate(obj)
-    for k, v in items:
-        path = (*prefix, k)
-        if isinstance(v, dict | list) and v:
-            _flatten(v, path, out)
-        else:
-            out.setdefault(".".join(map(str, path)), path)
-    return out
+class _Topic:
+    """A topic in use: its channels, decoder, first message and the fields it has."""
 
+    def __init__(self, name, encoding, schema):
+        self.name, self.encoding, self.schema = name, encoding, schema
+        self.ids, self.first, self.decoder, self._paths = set(), None, None, None
 
-def _get(doc, path):
-    for k in path:
-        try:
-            doc = doc[k]
-        except (KeyError, IndexError, TypeError):
-            return _MISSING
-    return doc
+    @property
+    def schema_text(self):
+        s = self.schema
+        return f"{s.name} ({s.encoding})" if s is not None and s.name else "none"
+
+    def paths(self, label):
+        if self._paths is None:
+            try:
+                self._paths = self.decoder.paths(self.first)
+            except FormatError as exc:
+                raise FormatError(f"topic {self.name} message 1: {exc.detail}", path=label) from None
+        return self._paths
+
+    def listing(self, label, limit=200):
+        parts, arrays = [], {}
+        for p, kind in self.paths(label).items():
+            if p and isinstance(p[-1], int) and kind == "number":
+                head = format_path(p[:-1])
+                if head in arrays:
+                    arrays[head][1] = p[-1]
+                    continue
+                arrays[head] = [len(parts), p[-1]]
+                parts.append(None)
+                continue
+            parts.append(format_path(p) + (" (string)" if kind == "string" else ""))
+        for head, (i, last) in arrays.items():
+            parts[i] = f"{head}[0]" if last == 0 else f"{head}[0..{last}]"
+        text = ", ".join(parts)
+        return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class McapSource:
-    """A raw MCAP log opened for streaming; reads ahead to the first JSON message.
+    """A raw MCAP log opened for streaming; reads ahead to each topic's first message.
 
     Parameters
     ----------
@@ -70,173 +92,418 @@ class McapSource:
     stream : binary file object
         The MCAP bytes from the start (a file or a pipe).
     size : int, optional
-        The file size when known: no record can be longer, which keeps a damaged
-        length field from asking for gigabytes.
+        The file size when known: no record can be longer.
     topic : str, optional
-        Only messages of this topic.
+        The readings topic.
     """
 
     format = "mcap"
 
     def __init__(self, label, stream, size=None, topic=None):
-        from mcap.reader import NonSeekingReader
+        self.label, self.topic = label, topic
+        self.max_ref_gap_s = None
+        self._it = iter_records(stream, label, size)
+        self._schemas, self._channels, self._topics = {}, {}, {}
+        self._ahead, self._skipped, self._ref_lost = [], 0, 0
+        self._gap_used = None
+        self._read_ahead()
 
-        self.label = label
-        self.topic = topic
-        self.skipped = 0  # messages of other encodings
-        self._topics = {}  # topic -> encoding seen
-        self._n = 0
-        limit = max(int(size), 64) if size else 1 << 30
-        reader = NonSeekingReader(stream, validate_crcs=True, record_size_limit=limit)
-        self._it = self._guard(reader.iter_messages(topics=topic, log_time_order=False))
-        self._first = next(self._json_messages(), None)
-        if self._first is None:
-            seen = ", ".join(f"{t} ({e})" for t, e in self._topics.items()) or "none"
-            where = f" on topic {topic}" if topic else ""
-            raise FormatError(f"no JSON messages{where}; channels seen: {seen}", path=label)
-        self._fields = _flatten(self._first[0])
-        self.names = list(self._fields)
+    # -- reading -------------------------------------------------------------------------------
 
-    def _guard(self, it):
-        """Iterate the mcap reader, turning whatever a damaged file raises into FormatError."""
-        while True:
-            try:
-                item = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:  # the mcap parser raises struct, zstd, Key, Unicode... errors
-                msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-                after = f" after message {self._n}" if self._n else ""
-                raise FormatError(
-                    f"damaged or truncated MCAP file{after} ({_clip(msg, 80)})", path=self.label
-                ) from None
-            yield item
-
-    def _json_messages(self):
-        for _schema, channel, message in self._it:
-            self._topics.setdefault(channel.topic, channel.message_encoding)
-            if channel.message_encoding.lower() != "json":
-                self.skipped += 1
-                continue
-            self._n += 1
-            try:
-                doc = json.loads(message.data)
-            except (ValueError, RecursionError) as exc:
-                raise FormatError(
-                    f"message is not JSON ({_clip(str(exc), 60)})", path=self.label, row=self._n
-                ) from None
-            if not isinstance(doc, dict):
-                raise FormatError(
-                    f"expected a JSON object per message; got {type(doc).__name__}",
-                    path=self.label,
-                    row=self._n,
+    def _note(self, rec):
+        if isinstance(rec, Messages):
+            return
+        if hasattr(rec, "topic"):
+            self._channels[rec.id] = rec
+            top = self._topics.get(rec.topic)
+            if top is None:
+                top = self._topics[rec.topic] = _Topic(
+                    rec.topic, rec.message_encoding, self._schemas.get(rec.schema_id)
                 )
-            yield doc, message.log_time, channel.topic
+            top.ids.add(rec.id)
+        else:
+            self._schemas[rec.id] = rec
 
-    @property
-    def notes(self):
-        """Lines for the summary: what was skipped."""
-        n = self.skipped
-        return (f"skipped {n} MCAP message{'s' if n != 1 else ''} not in JSON",) if n else ()
+    def _read_ahead(self):
+        have = 0
+        for rec in self._it:
+            self._ahead.append(rec)
+            self._note(rec)
+            if isinstance(rec, Messages):
+                chans, first = np.unique(rec.channel, return_index=True)
+                for ch, i in zip(chans.tolist(), first.tolist(), strict=True):
+                    top = self._topics.get(getattr(self._channels.get(ch), "topic", None))
+                    if top is not None and top.first is None:
+                        top.first = rec.raw[rec.start[i] : rec.start[i] + rec.size[i]]
+                have += int(rec.size.sum())
+                ready = all(t.first is not None for t in self._topics.values())
+                if (ready and have > _AHEAD_MIN_BYTES) or have > _AHEAD_BYTES:
+                    break
+
+    def _records(self):
+        while self._ahead:
+            yield self._ahead.pop(0)
+        for rec in self._it:
+            self._note(rec)
+            yield rec
+
+    # -- planning ------------------------------------------------------------------------------
+
+    def _seen(self):
+        return ", ".join(f"{t.name} ({t.encoding})" for t in self._topics.values()) or "none"
+
+    def _use(self, name):
+        """The topic ``name`` with its decoder; one line when it is absent or undecodable."""
+        top = self._topics.get(name)
+        if top is None or top.first is None:
+            raise FormatError(f"no messages on topic {name}; topics: {self._seen()}", path=self.label)
+        if top.decoder is None:
+            try:
+                top.decoder = decoder_for(top.encoding, top.schema)
+            except FormatError as exc:
+                raise FormatError(f"topic {name}: {exc.detail}", path=self.label) from None
+            if top.decoder is None:
+                raise FormatError(
+                    f"topic {name}: cannot decode messages of encoding {top.encoding!r} with schema "
+                    f"{top.schema_text}; magpipe reads json, cdr (ros2msg, ros2idl), ros1 (ros1msg) "
+                    "and protobuf",
+                    path=self.label,
+                )
+        return top
+
+    def _readings_topic(self, layout, explicit):
+        named = {split_topic(v)[0] for k, v in explicit.items() if k in layout.channels}
+        named.discard(None)
+        if len(named) > 1:
+            raise InputError(
+                f"channels mapped from several topics ({', '.join(sorted(named))}); "
+                "the readings come from one topic",
+                path=self.label,
+            )
+        if named:
+            return named.pop()
+        if self.topic is not None:
+            return self.topic
+        usable = [t for t in self._topics.values() if t.first is not None]
+        fits = []
+        for t in usable:
+            try:
+                paths = self._use(t.name).paths(self.label)
+            except FormatError:
+                continue
+            if all(ch in explicit or match_path(ch, paths) for ch in layout.channels):
+                fits.append(t.name)
+        if len(fits) == 1:
+            return fits[0]
+        if len(usable) == 1:
+            return usable[0].name
+        if not usable:
+            raise FormatError(f"no messages; topics: {self._seen()}", path=self.label)
+        what = "several topics have" if fits else "no topic has"
+        raise InputError(
+            f"{what} fields named like the channels of layout {layout.name} "
+            f"({', '.join(layout.channels)}); topics: {self._seen()}; give the topic, "
+            f"e.g. --map {layout.channels[0]}=TOPIC:FIELD",
+            path=self.label,
+        )
+
+    def _field(self, top, text, why, column):
+        """The numeric path of ``text`` in topic ``top``; one line naming what exists if none."""
+        paths = top.paths(self.label)
+        path = match_path(text, paths)
+        if path is None:
+            raise InputError(
+                f"topic {top.name} has no field {text}{why}; its fields: {top.listing(self.label)}",
+                path=self.label,
+                column=column,
+            )
+        if paths[path] != "number":
+            raise InputError(
+                f"field {format_path(path)} of topic {top.name} is {paths[path]}; expected a number{why}",
+                path=self.label,
+                column=column,
+            )
+        return path
+
+    def _time(self, top, field, unit):
+        """("log",) | ("stamp", sec, nsec) | ("num", path) for the topic's time."""
+        paths = top.paths(self.label)
+        if field is None:
+            for name in TIME_NAMES:
+                p = match_path(name, paths)
+                if p is not None and paths[p] == "number":
+                    return ("num", p), format_path(p)
+            return ("log",), "log_time"
+        if field == "log_time" and match_path(field, paths) is None:
+            return ("log",), "log_time"
+        base = parse_path(field, "--time-col")
+        for s, ns in _STAMPS:
+            sp = match_path(format_path((*base, s)), paths)
+            if sp is not None and sp[:-1] + (ns,) in paths:
+                return ("stamp", sp, sp[:-1] + (ns,)), format_path(sp[:-1])
+        p = self._field(top, field, " (--time-col)", field)
+        return ("num", p), format_path(p)
+
+    def plan(self, layout, explicit, time_cols, time_unit):
+        """(time key, time name, channel keys, {reference: key}) of the readings and reference."""
+        rname = self._readings_topic(layout, explicit)
+        readings = self._use(rname)
+        self._time_unit = time_unit
+        times = {}
+        for tc in [time_cols] if isinstance(time_cols, str) else list(time_cols or ()):
+            t, f = split_topic(tc)
+            times[t] = f
+        specs = {}  # key -> (topic, accessor)
+
+        def key_of(top, path, column, why):
+            p = self._field(top, path, why, column)
+            key = format_path(p) if top is readings else f"{top.name}:{format_path(p)}"
+            specs[key] = (top.name, ("num", p))
+            return key
+
+        channels = []
+        for ch in layout.channels:
+            if ch in explicit:
+                text = split_topic(explicit[ch])[1]
+                channels.append(key_of(readings, text, text, f" (from --map {ch}={explicit[ch]})"))
+            else:
+                p = match_path(ch, readings.paths(self.label))
+                if p is None:
+                    raise InputError(
+                        f"missing channel field {ch} (layout {layout.name}); the fields of topic "
+                        f"{rname} are {readings.listing(self.label, 160)}; map one with "
+                        f"--map {ch}=FIELD",
+                        path=self.label,
+                        column=ch,
+                    )
+                channels.append(key_of(readings, format_path(p), ch, ""))
+        reference, self._tracks, self._ref_keys = {}, {}, {}
+        for ref in REFERENCE:
+            if ref in explicit:
+                tname, text = split_topic(explicit[ref])
+                top = self._use(tname) if tname else readings
+                reference[ref] = key_of(top, text, text, f" (from --map {ref}={explicit[ref]})")
+                if top is not readings:
+                    self._tracks.setdefault(top.name, []).append(ref)
+                    self._ref_keys[ref] = reference[ref]
+            else:
+                p = match_path(ref, readings.paths(self.label))
+                if p is not None and format_path(p) not in channels:
+                    reference[ref] = key_of(readings, format_path(p), ref, "")
+        for t in times:
+            if t is not None and t != rname and t not in self._tracks:
+                raise InputError(f"--time-col {t}:{times[t]}: topic {t} is not read", path=self.label)
+        self._specs, self._readings = specs, readings
+        self._time_acc = {}
+        for name in [rname, *self._tracks]:
+            acc, tname = self._time(self._topics[name], times.get(name, times.get(None)), time_unit)
+            self._time_acc[name] = (acc, tname)
+        acc, tname = self._time_acc[rname]
+        tkey = LOG_TIME if acc[0] == "log" else tname
+        specs[tkey] = (rname, acc)
+        return tkey, tname, channels, reference
+
+    def native_unit(self, name):
+        acc = self._specs.get(name, (None, ("num",)))[1]
+        return "ns" if acc[0] in ("log", "stamp") else None
 
     def where(self, row):
         return ""
 
-    def native_unit(self, name):
-        return "ns" if name == LOG_TIME else None
+    @property
+    def notes(self):
+        lines = []
+        if self._skipped:
+            n = self._skipped
+            lines.append(f"skipped {n} MCAP message{'s' if n != 1 else ''} of other topics")
+        for name, refs in getattr(self, "_tracks", {}).items():
+            gap = "" if self._gap_used is None else f"{1e3 * self._gap_used:.6g} ms"
+            lines.append(
+                f"reference {', '.join(refs)} from {name}, interpolated to the readings' times: "
+                f"{self._ref_lost} sample{'s' if self._ref_lost != 1 else ''} farther than {gap} "
+                "from a reference message (or outside its span) left without (NaN)"
+            )
+        return tuple(lines)
+
+    # -- streaming -----------------------------------------------------------------------------
+
+    def _decode(self, top, batch, accs, row0, required=()):
+        """Columns of ``accs`` over the messages of ``batch``: float64 numbers, int64 ns times."""
+        paths = []
+        for a in accs:
+            paths.extend(a[1:])
+        try:
+            if isinstance(top.decoder, JsonDecoder):
+                req = [a[1] for a in accs if a in required and a[0] == "num"]
+                cols = top.decoder.columns(batch, paths, req)
+            else:
+                cols = top.decoder.columns(batch, paths)
+        except FormatError as exc:
+            raise self._row_error(top, exc, row0, accs) from None
+        out, k = [], 0
+        for a in accs:
+            if a[0] == "log":
+                out.append(batch.log_time)
+                continue
+            if a[0] == "stamp":
+                s, ns = cols[k], cols[k + 1]
+                k += 2
+                if s.dtype.kind == "f" or ns.dtype.kind == "f":
+                    out.append(s * 1e9 + ns)
+                else:
+                    out.append(s.astype(np.int64) * 1_000_000_000 + ns.astype(np.int64))
+                continue
+            out.append(cols[k].astype(np.float64, copy=False) if a not in required else cols[k])
+            k += 1
+        return out
+
+    def _row_error(self, top, exc, row0, accs):
+        index = getattr(exc, "index", None)
+        steps = getattr(exc, "path_steps", None)
+        column = None if steps is None else format_path(steps)
+        if top is self._readings:
+            row = None if index is None else row0 + index + 1
+            detail = exc.detail
+            if detail == "none":
+                used = [format_path(a[1]) for a in accs if a[0] == "num" and a is not accs[0]]
+                detail = (
+                    f"message on topic {top.name} has none of the fields {', '.join(used)}; "
+                    "give the topic of the Hall samples"
+                )
+            return FormatError(detail, path=self.label, row=row, column=column)
+        at = "" if index is None else f" message {row0 + index + 1}"
+        return FormatError(f"topic {top.name}{at}: {exc.detail}", path=self.label, column=column)
+
+    def _rel_s(self, raw, acc):
+        div = 1e9 if acc[0] in ("log", "stamp") else _div(self._time_unit)
+        if raw.dtype.kind in "iu" and self._origin_div == div and isinstance(self._origin, int):
+            return (raw - self._origin) / div
+        return raw / div - self._origin / self._origin_div
 
     def batches(self, wanted, batch_rows=65536, required=()):
-        """Yield ``(rows, {name: array})``: float64 per field, int64 ns for LOG_TIME.
+        """Yield ``(rows, {key: array})`` of the readings topic, reference interpolated."""
+        rtop = self._readings
+        keys = [k for k in dict.fromkeys(wanted) if self._specs[k][0] == rtop.name]
+        accs = [self._specs[k][1] for k in keys]
+        req = [self._specs[k][1] for k in required]
+        racc = self._time_acc[rtop.name][0]
+        if racc not in accs:
+            accs.append(racc)
+        tracks = {}
+        for name, refs in self._tracks.items():
+            ref_keys = [k for k in wanted if self._specs[k][0] == name]
+            tracks[name] = (
+                RefTrack([r for r in refs], self.label, name),
+                [self._specs[k][1] for k in ref_keys],
+                self._time_acc[name],
+            )
+        ids = {name: np.array(sorted(self._topics[name].ids)) for name in [rtop.name, *tracks]}
+        pend = {name: Batch() for name in ids}
+        done = dict.fromkeys(pend, 0)
+        held, row0, self._origin = None, 0, None
 
-        ``required`` fields must be present (not null) in every message (the
-        time); every field of ``wanted`` must be in the first message.
-        """
-        wanted = list(dict.fromkeys(wanted))
-        fields = [w for w in wanted if w != LOG_TIME]
-        first = self._first[0]
-        for f in fields:
-            if _get(first, self._fields.get(f, (f,))) is _MISSING:
-                raise FormatError(
-                    f"no field {f} in the first JSON message (its fields: "
-                    f"{_clip(', '.join(self.names), 120)})",
-                    path=self.label,
-                    row=1,
-                    column=f,
-                )
-        paths = [self._fields[f] for f in fields]
-        optional = [f not in required for f in fields]
-        n_optional = sum(optional)
-        batch_rows = max(1, int(batch_rows))
-
-        def messages():
-            yield self._first
-            yield from self._json_messages()
-
-        values = [[] for _ in fields]
-        times = []
-        row0 = 0
-        n = 0
-        for doc, log_time, topic in messages():
-            n += 1
-            absent = 0
-            for j, path in enumerate(paths):
-                v = doc.get(path[0], _MISSING) if len(path) == 1 else _get(doc, path)
-                cls = v.__class__
-                if cls is float or cls is int:
-                    pass
-                elif v is None or v is _MISSING:
-                    if not optional[j]:
-                        raise FormatError(
-                            f"the time field {fields[j]} is {'null' if v is None else 'missing'}",
-                            path=self.label,
-                            row=row0 + n,
-                            column=fields[j],
-                        )
-                    absent += v is _MISSING
-                    v = None
-                else:
-                    raise FormatError(
-                        f"expected a number or null; got {_clip(json.dumps(v))}",
-                        path=self.label,
-                        row=row0 + n,
-                        column=fields[j],
+        def decode_refs():
+            for name, (track, raccs, (tacc, tname)) in tracks.items():
+                batch = pend[name]
+                if not len(batch):
+                    continue
+                cols = self._decode(self._topics[name], batch, [tacc, *raccs], done[name])
+                done[name] += len(batch)
+                pend[name] = Batch()
+                if self._origin is not None:
+                    track.add(
+                        self._rel_s(cols[0], tacc), dict(zip(track.names, cols[1:], strict=True)), tname
                     )
-                values[j].append(v)
-            if n_optional and absent == n_optional:
-                used = ", ".join(f for f, o in zip(fields, optional, strict=True) if o)
-                raise FormatError(
-                    f"message on topic {topic} has none of the fields {used}; "
-                    "give the topic of the Hall samples",
-                    path=self.label,
-                    row=row0 + n,
+                else:  # before the first reading: keep them raw until the origin is known
+                    track._raw = [*getattr(track, "_raw", []), (cols[0], cols[1:])]
+
+        def decode_readings():
+            nonlocal held, row0
+            batch = pend[rtop.name]
+            if not len(batch):
+                return
+            cols = self._decode(rtop, batch, accs, row0, req)
+            pend[rtop.name] = Batch()
+            n = len(batch)
+            t = cols[accs.index(racc)]
+            if self._origin is None:
+                first = t[0]
+                self._origin = int(first) if t.dtype.kind in "iu" else float(first)
+                self._origin_div = 1e9 if racc[0] in ("log", "stamp") else _div(self._time_unit)
+                for track, _raccs, (tacc, tname) in tracks.values():
+                    for traw, vals in getattr(track, "_raw", []):
+                        track.add(self._rel_s(traw, tacc), dict(zip(track.names, vals, strict=True)), tname)
+                    track._raw = []
+            rows = np.arange(row0 + 1, row0 + n + 1, dtype=np.int64)
+            row0 += n
+            part = (rows, dict(zip(keys, cols[: len(keys)], strict=True)), self._rel_s(t, racc))
+            held = part if held is None else _cat(held, part)
+
+        def emit(final):
+            nonlocal held
+            if held is None:
+                return None
+            rows, cols, trel = held
+            n = len(rows)
+            if tracks and not final:
+                n = int(np.searchsorted(trel, min(tr[0].last_t for tr in tracks.values()), side="right"))
+            if n == 0:
+                return None
+            out = (rows[:n], {k: v[:n] for k, v in cols.items()})
+            if tracks:
+                gap = self._gap(trel, tracks)
+                for track, _raccs, _t in tracks.values():
+                    vals, lost = track.at(trel[:n], gap)
+                    self._ref_lost += int(lost.sum())
+                    for ref, v in vals.items():
+                        out[1][self._ref_keys[ref]] = v
+                    if n < len(rows):
+                        track.trim(trel[n])
+            held = None if n == len(rows) else (rows[n:], {k: v[n:] for k, v in cols.items()}, trel[n:])
+            return out
+
+        for rec in self._records():
+            if not isinstance(rec, Messages):
+                continue
+            used = 0
+            for name, cids in ids.items():
+                idx = np.flatnonzero(np.isin(rec.channel, cids))
+                pend[name].add(rec, idx)
+                used += len(idx)
+            self._skipped += len(rec.size) - used
+            if len(pend[rtop.name]) >= batch_rows:
+                decode_readings()
+                decode_refs()
+                out = emit(final=False)
+                if out is not None:
+                    yield out
+        decode_readings()
+        decode_refs()
+        out = emit(final=True)
+        if out is not None:
+            yield out
+
+    def _gap(self, trel, tracks):
+        if self._gap_used is None:
+            if self.max_ref_gap_s is not None:
+                self._gap_used = self.max_ref_gap_s
+            else:
+                d = np.diff(trel)
+                slow = max(
+                    [float(np.median(d)) if len(d) else 0.0]
+                    + [tr[0].median_interval() for tr in tracks.values()]
                 )
-            times.append(log_time)
-            if n == batch_rows:
-                yield self._emit(row0, n, fields, values, times, wanted)
-                row0 += n
-                n = 0
-                values = [[] for _ in fields]
-                times = []
-        if n:
-            yield self._emit(row0, n, fields, values, times, wanted)
-
-    def _emit(self, row0, n, fields, values, times, wanted):
-        cols = {}
-        for f, vals in zip(fields, values, strict=True):
-            try:
-                cols[f] = np.array(vals, dtype=np.float64)
-            except OverflowError:
-                i = next(i for i, v in enumerate(vals) if v is not None and abs(v) > 1e308)
-                raise FormatError(
-                    "number too large for float64", path=self.label, row=row0 + i + 1, column=f
-                ) from None
-        if LOG_TIME in wanted:
-            try:
-                cols[LOG_TIME] = np.array(times, dtype=np.int64)
-            except OverflowError:  # log times past 2**63 ns: only a damaged file has them
-                cols[LOG_TIME] = np.array(times, dtype=np.float64)
-        return np.arange(row0 + 1, row0 + n + 1, dtype=np.int64), cols
+                self._gap_used = 2 * slow if math.isfinite(slow) else math.inf
+        return self._gap_used
 
 
-def _clip(text, n=40):
-    return text if len(text) <= n else text[: n - 3] + "..."
+def _cat(a, b):
+    return (
+        np.concatenate([a[0], b[0]]),
+        {k: np.concatenate([a[1][k], b[1][k]]) for k in a[1]},
+        np.concatenate([a[2], b[2]]),
+    )
+
+
+def _div(unit):
+    return {"s": 1, "ms": 1e3, "us": 1e6, "ns": 1e9}[unit]
