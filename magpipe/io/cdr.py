@@ -41,8 +41,8 @@ class Layout:
         Path (tuple) -> (offset, primitive) of every number.
     arrays : dict
         Path of an array of numbers -> (offset, primitive, length).
-    strings : list
-        Paths of the strings (for listing the fields).
+    strings : dict
+        Path of each string -> its offset (for listing the fields).
     prefixes : list of int
         Offsets of the uint32 length prefixes read.
     size : int
@@ -52,7 +52,7 @@ class Layout:
     """
 
     def __init__(self, order, size):
-        self.scalars, self.arrays, self.strings, self.prefixes = {}, {}, [], []
+        self.scalars, self.arrays, self.strings, self.prefixes = {}, {}, {}, []
         self.order, self.size = order, size
 
     def locate(self, path):
@@ -108,9 +108,9 @@ def walk(schema, data, ros1=False, name=None):
             lay.scalars[path] = (pos, base)
             return pos + size
         if base == STRING:
+            lay.strings[path] = pos
             pos, n = prefix(pos)
             need(pos, n)
-            lay.strings.append(path)
             return pos + n
         for f in schema.fields(base):
             pos = member(pos, f, (*path, f.name))

@@ -53,13 +53,11 @@ class LayoutDecoder:
 
     def paths(self, data):
         lay = cdr.walk(self.schema, data, self.ros1)
-        paths = dict.fromkeys(lay.scalars, "number")
-        for p, (_, _, n) in lay.arrays.items():
-            paths.update(dict.fromkeys(((*p, i) for i in range(n)), "number"))
-            if not n:
-                paths[p] = "empty"
-        paths.update(dict.fromkeys(lay.strings, "string"))
-        return paths
+        found = [(off, p, "number") for p, (off, _) in lay.scalars.items()]
+        found += [(off, p, "string") for p, off in lay.strings.items()]
+        for p, (off, _, n) in lay.arrays.items():
+            found += [(off, (*p, i), "number") for i in range(n)] if n else [(off, p, "empty")]
+        return {p: kind for _, p, kind in sorted(found, key=lambda f: f[0])}  # in message order
 
     def columns(self, batch, paths):
         return cdr.decode(self.schema, batch, paths, self.ros1)

@@ -321,7 +321,7 @@ class McapSource:
             lines.append(
                 f"reference {', '.join(refs)} from {name}, interpolated to the readings' times: "
                 f"{self._ref_lost} sample{'s' if self._ref_lost != 1 else ''} farther than {gap} "
-                "from a reference message (or outside its span) left without (NaN)"
+                "from the reference messages either side (or outside their span) left without (NaN)"
             )
         return tuple(lines)
 
@@ -348,10 +348,14 @@ class McapSource:
             if a[0] == "stamp":
                 s, ns = cols[k], cols[k + 1]
                 k += 2
-                if s.dtype.kind == "f" or ns.dtype.kind == "f":
-                    out.append(s * 1e9 + ns)
-                else:
+                whole = all(
+                    c.dtype.kind in "iu" or (np.isfinite(c).all() and (c == np.trunc(c)).all())
+                    for c in (s, ns)
+                )  # JSON numbers come as float64: exact below 2**53
+                if whole:
                     out.append(s.astype(np.int64) * 1_000_000_000 + ns.astype(np.int64))
+                else:
+                    out.append(s * 1e9 + ns)
                 continue
             out.append(cols[k].astype(np.float64, copy=False) if a not in required else cols[k])
             k += 1

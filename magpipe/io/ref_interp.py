@@ -2,7 +2,8 @@
 
 Linear between the two reference messages around a reading; ``theta_rad`` on the circle (the
 shorter way round, continuing the earlier message's branch).  A reading farther than the gap
-from the nearest reference message, or outside the reference's time span, gets NaN.
+from either reference message around it (inside a dropout), or outside the reference's time
+span, gets NaN: the reference is not interpolated across a gap.
 """
 
 from __future__ import annotations
@@ -71,8 +72,8 @@ class RefTrack:
         t0, t1 = tr[i0], tr[i1]
         span = t1 - t0
         frac = np.divide(t_s - t0, span, out=np.zeros(len(t_s)), where=span > 0)
-        near = np.minimum(np.abs(t_s - t0), np.abs(t1 - t_s))
-        lost = (t_s < tr[0]) | (t_s > tr[-1]) | ~(near <= gap_s)
+        far = np.where(t_s == t0, 0.0, np.maximum(t_s - t0, t1 - t_s))  # from the messages either side
+        lost = (t_s < tr[0]) | (t_s > tr[-1]) | ~(far <= gap_s)
         out = {}
         for k in self.names:
             v = self.values[k]
