@@ -65,7 +65,12 @@ class TableWriter:
 
         if self._writer is None:
             self._schema = _schema(columns, self.meta)
-            self._writer = pq.ParquetWriter(str(self._tmp), self._schema, compression=self.compression)
+            # dictionary pages only where values repeat (flags, counts): measured floats never
+            # do, and trying costs 4x the write (48k rows x 10 float columns: 125 -> 29 ms)
+            coded = [f.name for f in self._schema if not pa.types.is_floating(f.type)]
+            self._writer = pq.ParquetWriter(
+                str(self._tmp), self._schema, compression=self.compression, use_dictionary=coded
+            )
         arrays = [pa.array(np.asarray(columns[f.name]), type=f.type) for f in self._schema]
         self._writer.write_table(pa.Table.from_arrays(arrays, schema=self._schema))
         self.rows += len(arrays[0]) if arrays else 0
