@@ -43,8 +43,8 @@ class Layout:
         Path of an array of numbers -> (offset, primitive, length).
     strings : dict
         Path of each string -> its offset (for listing the fields).
-    prefixes : list of int
-        Offsets of the uint32 length prefixes read.
+    prefixes : list of (int, int)
+        Offset and value of each uint32 length prefix read.
     size : int
         The message's size in bytes.
     order : str
@@ -97,8 +97,9 @@ def walk(schema, data, ros1=False, name=None):
     def prefix(pos):
         pos = aligned(pos, 4)
         need(pos, 4)
-        lay.prefixes.append(pos)
-        return pos + 4, u32(data, pos)[0]
+        n = u32(data, pos)[0]
+        lay.prefixes.append((pos, n))
+        return pos + 4, n
 
     def value(pos, base, path):
         if base in PRIMITIVE_SIZES:
@@ -139,13 +140,6 @@ def walk(schema, data, ros1=False, name=None):
     return lay
 
 
-def _column(mat, at, offset, prim, order):
-    size = PRIMITIVE_SIZES[prim]
-    j = at[offset]  # the gathered bytes of a field are adjacent, in order
-    raw = np.ascontiguousarray(mat[:, j : j + size])
-    return raw.view(order + _CODES[prim]).ravel()
-
-
 def decode(schema, batch, paths, ros1=False):
     """Columns of the numbers at ``paths`` over the messages of ``batch`` (a
     :class:`~magpipe.io.mcap_records.Batch`).
@@ -161,8 +155,9 @@ def decode(schema, batch, paths, ros1=False):
     layouts = 0
     while todo.any():
         r0 = int(np.argmax(todo))
+        data = batch.data(r0)
         try:
-            lay = walk(schema, batch.data(r0), ros1)
+            lay = walk(schema, data, ros1)
         except FormatError as exc:
             exc.index = r0
             raise
@@ -172,22 +167,18 @@ def decode(schema, batch, paths, ros1=False):
         else:
             rows = np.array([r0])
         hits = [lay.locate(path) for path in paths]
-        check = [*([0, 1] if not ros1 else []), *(p + k for p in lay.prefixes for k in range(4))]
-        need = set(check)
-        for h in hits:
-            if h is not None:
-                need.update(range(h[0], h[0] + PRIMITIVE_SIZES[h[1]]))
-        cols = np.array(sorted(need), dtype=np.int64)
-        at = {int(c): j for j, c in enumerate(cols)}
-        mat = batch.matrix(rows, cols)  # only the bytes checked or read
-        if check and len(rows) > 1:
-            ci = [at[c] for c in check]
-            same = (mat[:, ci] == mat[0, ci]).all(axis=1)
+        if len(rows) > 1:  # the same layout: the same header and length prefixes
+            same = np.ones(len(rows), dtype=bool)
+            if not ros1:
+                same &= batch.column(rows, 0, ">u2") == (data[0] << 8 | data[1])
+            for pos, value in lay.prefixes:
+                same &= batch.column(rows, pos, lay.order + "u4") == value
             if not same.all():
-                rows, mat = rows[same], mat[same]
+                rows = rows[same]
         todo[rows] = False
         for j, h in enumerate(hits):
-            parts[j].append((rows, None if h is None else _column(mat, at, h[0], h[1], lay.order)))
+            col = None if h is None else batch.column(rows, h[0], lay.order + _CODES[h[1]])
+            parts[j].append((rows, col))
     out = []
     for part in parts:
         if len(part) == 1 and part[0][1] is not None:

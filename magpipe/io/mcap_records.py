@@ -44,11 +44,13 @@ class Batch:
     def __init__(self):
         self.parts = []  # (Messages, indices into it)
         self.n = 0
+        self._flat = None
 
     def add(self, msgs, idx):
         if len(idx):
             self.parts.append((msgs, idx))
             self.n += len(idx)
+            self._flat = None
 
     def __len__(self):
         return self.n
@@ -79,17 +81,44 @@ class Batch:
     def joined(self, sep):
         return sep.join(self.datas())
 
-    def matrix(self, rows, cols):
-        """Bytes ``cols`` (offsets) of messages ``rows`` as a (len(rows), len(cols)) uint8 array."""
-        out = np.empty((len(rows), len(cols)), dtype=np.uint8)
-        lo = 0
-        for m, idx in self.parts:
-            hi = lo + len(idx)
-            sel = np.flatnonzero((rows >= lo) & (rows < hi))
-            if len(sel):
-                starts = m.start[idx[rows[sel] - lo]]
-                out[sel] = m.buf[starts[:, None] + cols]
-            lo = hi
+    def _joined(self):
+        """The batch's chunks in one buffer, each message's start in it, and the messages
+        grouped by the alignment of their start (computed once a batch)."""
+        if self._flat is None:
+            bufs, starts, base = [], [], 0
+            for m, idx in self.parts:
+                if not bufs or bufs[-1][0] is not m:
+                    bufs.append((m, base))
+                    base += len(m.raw)
+                starts.append(m.start[idx] + bufs[-1][1])
+            raw = b"".join(m.raw for m, _ in bufs) if len(bufs) > 1 else bufs[0][0].raw
+            starts = np.concatenate(starts)
+            order = np.argsort(starts % 8, kind="stable")
+            bounds = np.searchsorted(starts[order] % 8, np.arange(9))
+            self._flat = raw, starts, order, bounds
+        return self._flat
+
+    def column(self, rows, offset, dtype):
+        """The value of ``dtype`` at byte ``offset`` of each message ``rows``: one gather a field.
+
+        Values sit at any byte, so the messages are taken in groups of one alignment, each
+        group read through a view of the buffer in ``dtype`` from that alignment on.
+        """
+        dtype = np.dtype(dtype)
+        size = dtype.itemsize
+        raw, starts, order, bounds = self._joined()
+        every = len(rows) == self.n
+        out = np.empty(len(rows), dtype=dtype)
+        for g in range(8):
+            sel = order[bounds[g] : bounds[g + 1]]
+            if not every:
+                sel = np.flatnonzero((starts[rows] % 8) == g)
+            if not len(sel):
+                continue
+            r = (g + offset) % size
+            view = np.frombuffer(raw, dtype=dtype, offset=r, count=(len(raw) - r) // size)
+            at = (starts[sel] if every else starts[rows[sel]]) + offset
+            out[sel] = view[(at - r) // size]
         return out
 
 
