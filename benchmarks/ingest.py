@@ -39,8 +39,10 @@ MAP = [f"{c}=/hall:data[{j}]" for j, c in enumerate(CHANNELS)] + [
     "y_mm=/reference:pose.position.y",
     "theta_rad=/reference:theta",
 ]
-HALL = "std_msgs/Header header\nfloat64[] data\n" + "=" * 80 + (
-    "\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"
+HALL = (
+    "std_msgs/Header header\nfloat64[] data\n"
+    + "=" * 80
+    + ("\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n")
 )
 POSE = (
     "std_msgs/Header header\ngeometry_msgs/Pose pose\nfloat64 theta\n"
@@ -65,7 +67,11 @@ def _messages(n):
     for i in range(n):
         ns = T0_NS + i * 1_000_000
         stamp = {"sec": ns // 10**9, "nanosec": ns % 10**9}
-        yield ns + 40_000, "/hall", {"header": {"stamp": stamp, "frame_id": "head"}, "data": readings[i].tolist()}
+        yield (
+            ns + 40_000,
+            "/hall",
+            {"header": {"stamp": stamp, "frame_id": "head"}, "data": readings[i].tolist()},
+        )
         if i % 3 == 1:
             r = ns + 370_000
             t = (r - T0_NS) / 1e9
@@ -117,7 +123,10 @@ def main():
             out = Path(tmp) / "log.parquet"
             kw = {"mapping": MAP, "time_col": "header.stamp"}
             ingest(raw, "kawato3", out, **kw)  # imports and first use
-            warm = min(_timed(lambda raw=raw, out=out, kw=kw: ingest(raw, "kawato3", out, **kw)) for _ in range(args.repeat))
+            warm = min(
+                _timed(lambda raw=raw, out=out, kw=kw: ingest(raw, "kawato3", out, **kw))
+                for _ in range(args.repeat)
+            )
             cmd = [str(magpipe), "ingest", str(raw), "--layout", "kawato3", "-o", str(out)]
             cmd += [a for m in MAP for a in ("--map", m)] + ["--time-col", "header.stamp"]
             env = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -126,7 +135,8 @@ def main():
             size = raw.stat().st_size / 1e6
             rows.append((kind, args.messages, size, warm, cold))
     print(f"ingest of MCAP: {args.messages} readings on /hall + {args.messages // 3} reference messages")
-    print(f"{'encoding':<10} {'file MB':>8} {'warm s':>8} {'warm msg/s':>11} {'cold s':>8} {'cold msg/s':>11}")
+    head = ("encoding", "file MB", "warm s", "warm msg/s", "cold s", "cold msg/s")
+    print(f"{head[0]:<10} {head[1]:>8} {head[2]:>8} {head[3]:>11} {head[4]:>8} {head[5]:>11}")
     for kind, n, size, warm, cold in rows:
         print(f"{kind:<10} {size:8.2f} {warm:8.3f} {n / warm:11,.0f} {cold:8.3f} {n / cold:11,.0f}")
     print("(messages/s counts readings written; warm: ingest() in a running process, cold: the command)")

@@ -449,8 +449,9 @@ class McapSource:
                 return None
             rows, cols, trel = held
             n = len(rows)
-            if tracks and not final:
+            if tracks and not final:  # readings wait for the reference messages after them
                 n = int(np.searchsorted(trel, min(tr[0].last_t for tr in tracks.values()), side="right"))
+                n = max(n, len(rows) - 2 * batch_rows)  # not forever: a reference that stopped
             if n == 0:
                 return None
             out = (rows[:n], {k: v[:n] for k, v in cols.items()})
@@ -461,8 +462,7 @@ class McapSource:
                     self._ref_lost += int(lost.sum())
                     for ref, v in vals.items():
                         out[1][self._ref_keys[ref]] = v
-                    if n < len(rows):
-                        track.trim(trel[n])
+                    track.trim(trel[n] if n < len(rows) else trel[n - 1])
             held = None if n == len(rows) else (rows[n:], {k: v[n:] for k, v in cols.items()}, trel[n:])
             return out
 

@@ -149,17 +149,19 @@ def _record_starts(data, buf):
     pos = 0
     length_at = _U64.unpack_from
     out = []
+    walk = _WALK
     while pos < end - 8:
         walked = []
-        while pos < end - 8 and len(walked) < _WALK:
+        while pos < end - 8 and len(walked) < walk:
             walked.append(pos)
             pos += 9 + length_at(data, pos + 1)[0]
         out.append(np.array(walked, dtype=np.int64))
-        if pos >= end - 8 or len(walked) < _WALK:
+        if pos >= end - 8 or len(walked) < walk:
             break
-        sizes = np.diff([*walked, pos])
+        sizes = np.diff([*walked[-_WALK:], pos])
         period = next((p for p in range(1, _WALK // 2) if (sizes[p:] == sizes[:-p]).all()), None)
         if period is None:
+            walk *= 4  # sizes that vary (JSON text): look again less often
             continue
         stride = int(sizes[-period:].sum())
         base = pos + np.concatenate([[0], np.cumsum(sizes[-period:])[:-1]])
