@@ -180,6 +180,11 @@ class McapSource:
                 "the readings come from one topic",
                 path=self.label,
             )
+        if named and self.topic is not None and self.topic not in named:
+            raise InputError(
+                f"--topic {self.topic} and the channels' --map (topic {named.pop()}) disagree; give one",
+                path=self.label,
+            )
         if named:
             return named.pop()
         if self.topic is not None:
@@ -244,6 +249,21 @@ class McapSource:
         p = self._field(top, field, " (--time-col)", field)
         return ("num", p), format_path(p)
 
+    def _named_elsewhere(self, name, rname):
+        """(topic, path) of the one other topic with a number field called ``name``, else None."""
+        hits = []
+        for t in self._topics.values():
+            if t.name == rname or t.first is None:
+                continue
+            try:
+                paths = self._use(t.name).paths(self.label)
+            except FormatError:
+                continue
+            p = match_path(name, paths)
+            if p is not None and paths[p] == "number":
+                hits.append((t, p))
+        return hits[0] if len(hits) == 1 else None
+
     def plan(self, layout, explicit, time_cols, time_unit):
         """(time key, time name, channel keys, {reference: key}) of the readings and reference."""
         rname = self._readings_topic(layout, explicit)
@@ -290,6 +310,11 @@ class McapSource:
                 p = match_path(ref, readings.paths(self.label))
                 if p is not None and format_path(p) not in channels:
                     reference[ref] = key_of(readings, format_path(p), ref, "")
+                elif p is None and (found := self._named_elsewhere(ref, rname)) is not None:
+                    top, p = found  # a reference topic whose fields are named x_mm, y_mm...
+                    reference[ref] = key_of(top, format_path(p), ref, "")
+                    self._tracks.setdefault(top.name, []).append(ref)
+                    self._ref_keys[ref] = reference[ref]
         for t in times:
             if t is not None and t != rname and t not in self._tracks:
                 raise InputError(f"--time-col {t}:{times[t]}: topic {t} is not read", path=self.label)
