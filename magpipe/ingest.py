@@ -1,11 +1,12 @@
 """Ingest a raw Hall log (CSV, Parquet or MCAP) into the canonical log (``magpipe.log/1``).
 
 The format comes from the file's first bytes: ``PAR1`` is Parquet, ``\\x89MCAP0\\r\\n``
-is MCAP, anything else is CSV text (:mod:`magpipe.io.csv` describes the dialects,
-:mod:`magpipe.io.mcap_raw` and ``schemas/ingest-mcap.schema.json`` the accepted
-MCAP messages).  A raw Parquet file is any Parquet file with numeric columns
-(integers, floats, decimals; a timestamp or duration time column is read in
-its own unit).  ``-`` reads standard input.
+is MCAP, anything else is CSV text (:mod:`magpipe.io.csv` describes the dialects).  A raw
+Parquet file is any Parquet file with numeric columns (integers, floats, decimals; a timestamp
+or duration time column is read in its own unit).  MCAP messages may be JSON, ROS 2 CDR, ROS 1
+or protobuf, the readings on one topic and the reference on others (interpolated to the
+readings' times); fields are reached by path, ``A_x=/hall:data[0]``
+(:mod:`magpipe.io.mcap_raw`).  ``-`` reads standard input.
 
 Columns: time from ``time_col``, else the first of ``t_s``, ``t``, ``time``,
 ``timestamp`` (for MCAP, else the message log time); one column per channel of
