@@ -7,7 +7,8 @@ The files: ``--messages`` readings on /hall at 1 kHz (``std_msgs/Header`` + ``fl
 of the six kawato3 channels; ROS 2 written by mcap_ros2's writer, JSON by mcap's with the same
 fields) and a reference on /reference at a third of the rate at other times (a
 ``PoseStamped``-like message: header, pose.position, theta), zstd chunks of 1 MB as the writers
-make them.  Ingested with ``--map A_x=/hall:data[0] ... x_mm=/reference:pose.position.x``,
+make them (``--encodings`` adds protobuf, by mcap_protobuf's writer, and ROS 1, by
+mcap_ros1's).  Ingested with ``--map A_x=/hall:data[0] ... x_mm=/reference:pose.position.x``,
 ``--time-col header.stamp``, the reference interpolated to every reading.
 
 Two figures each, readings (rows written) per second:
@@ -109,26 +110,104 @@ def write_json(path, n):
         w.finish()
 
 
+def write_protobuf(path, n):
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
+    from mcap_protobuf.writer import Writer
+
+    pool = descriptor_pool.DescriptorPool()
+    pool.AddSerializedFile(timestamp_pb2.DESCRIPTOR.serialized_pb)
+    fd = descriptor_pb2.FileDescriptorProto(name="bench.proto", package="bench", syntax="proto3")
+    fd.dependency.append("google/protobuf/timestamp.proto")
+    F = descriptor_pb2.FieldDescriptorProto
+    ts = ".google.protobuf.Timestamp"
+    hall = fd.message_type.add(name="Hall")
+    hall.field.add(name="stamp", number=1, type=F.TYPE_MESSAGE, type_name=ts)
+    hall.field.add(name="data", number=2, type=F.TYPE_DOUBLE, label=F.LABEL_REPEATED)
+    point = fd.message_type.add(name="Point")
+    for k, name in enumerate("xyz"):
+        point.field.add(name=name, number=k + 1, type=F.TYPE_DOUBLE)
+    pose = fd.message_type.add(name="Pose")
+    pose.field.add(name="position", number=1, type=F.TYPE_MESSAGE, type_name=".bench.Point")
+    ref = fd.message_type.add(name="StagePose")
+    ref.field.add(name="header", number=1, type=F.TYPE_MESSAGE, type_name=".bench.Hall")
+    ref.field.add(name="pose", number=2, type=F.TYPE_MESSAGE, type_name=".bench.Pose")
+    ref.field.add(name="theta", number=3, type=F.TYPE_DOUBLE)
+    pool.Add(fd)
+    Hall = message_factory.GetMessageClass(pool.FindMessageTypeByName("bench.Hall"))
+    Ref = message_factory.GetMessageClass(pool.FindMessageTypeByName("bench.StagePose"))
+    with open(path, "wb") as fh, Writer(fh) as w:
+        for log_time, topic, msg in sorted(_messages(n), key=lambda m: m[0]):
+            st = msg["header"]["stamp"]
+            if topic == "/hall":
+                m = Hall(data=msg["data"])
+                m.stamp.seconds, m.stamp.nanos = st["sec"], st["nanosec"]
+            else:
+                m = Ref(theta=msg["theta"])
+                m.header.stamp.seconds, m.header.stamp.nanos = st["sec"], st["nanosec"]
+                m.pose.position.x, m.pose.position.y = (
+                    msg["pose"]["position"]["x"],
+                    msg["pose"]["position"]["y"],
+                )
+            w.write_message(topic, m, log_time=log_time, publish_time=log_time)
+
+
+def write_ros1(path, n):
+    from mcap_ros1._vendor.genpy import Time, dynamic
+    from mcap_ros1.writer import Writer
+
+    header = "=" * 80 + "\nMSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id\n"
+    Hall = dynamic.generate_dynamic("hall_msgs/Hall", "Header header\nfloat64[] data\n" + header)
+    text = "Header header\ngeometry_msgs/Pose pose\nfloat64 theta\n" + header + "=" * 80
+    text += "\nMSG: geometry_msgs/Pose\ngeometry_msgs/Point position\n" + "=" * 80
+    text += "\nMSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
+    Ref = dynamic.generate_dynamic("stage_msgs/StagePose", text)
+    Hall, Ref = Hall["hall_msgs/Hall"], Ref["stage_msgs/StagePose"]
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        for log_time, topic, msg in sorted(_messages(n), key=lambda m: m[0]):
+            st = msg["header"]["stamp"]
+            if topic == "/hall":
+                m = Hall(data=msg["data"])
+            else:
+                m = Ref(theta=msg["theta"])
+                m.pose.position.x, m.pose.position.y = (
+                    msg["pose"]["position"]["x"],
+                    msg["pose"]["position"]["y"],
+                )
+            m.header.stamp = Time(st["sec"], st["nanosec"])
+            w.write_message(topic, m, log_time=log_time)
+        w.finish()
+
+
+WRITERS = {"ros2": ("ROS 2 CDR", write_ros2), "json": ("JSON", write_json)}
+WRITERS.update(protobuf=("protobuf", write_protobuf), ros1=("ROS 1", write_ros1))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--messages", type=int, default=48_000, help="readings on /hall")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--encodings", default="ros2,json", help="of ros2, json, protobuf, ros1")
     args = ap.parse_args()
     magpipe = Path(sys.executable).parent / "magpipe"
     with tempfile.TemporaryDirectory(prefix="magpipe-bench-ingest-") as tmp:
         rows = []
-        for kind, writer in (("ROS 2 CDR", write_ros2), ("JSON", write_json)):
-            raw = Path(tmp) / f"{kind.split()[0].lower()}.mcap"
+        for name in args.encodings.split(","):
+            kind, writer = WRITERS[name]
+            raw = Path(tmp) / f"{name}.mcap"
             writer(raw, args.messages)
             out = Path(tmp) / "log.parquet"
             kw = {"mapping": MAP, "time_col": "header.stamp"}
+            if name == "protobuf":  # its Hall message has the stamp at the top
+                kw["time_col"] = ["/hall:stamp", "/reference:header.stamp"]
             ingest(raw, "kawato3", out, **kw)  # imports and first use
             warm = min(
                 _timed(lambda raw=raw, out=out, kw=kw: ingest(raw, "kawato3", out, **kw))
                 for _ in range(args.repeat)
             )
             cmd = [str(magpipe), "ingest", str(raw), "--layout", "kawato3", "-o", str(out)]
-            cmd += [a for m in MAP for a in ("--map", m)] + ["--time-col", "header.stamp"]
+            cmd += [a for m in MAP for a in ("--map", m)]
+            cmd += [a for t in _list(kw["time_col"]) for a in ("--time-col", t)]
             env = {**os.environ, "PYTHONWARNINGS": "ignore"}
             run = lambda cmd=cmd, env=env: subprocess.run(cmd, check=True, capture_output=True, env=env)  # noqa: E731
             cold = min(_timed(run) for _ in range(args.repeat))
@@ -140,6 +219,10 @@ def main():
     for kind, n, size, warm, cold in rows:
         print(f"{kind:<10} {size:8.2f} {warm:8.3f} {n / warm:11,.0f} {cold:8.3f} {n / cold:11,.0f}")
     print("(messages/s counts readings written; warm: ingest() in a running process, cold: the command)")
+
+
+def _list(x):
+    return [x] if isinstance(x, str) else list(x)
 
 
 def _timed(fn):
