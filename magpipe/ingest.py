@@ -37,13 +37,10 @@ from .errors import InputError
 from .io.log import REFERENCE, LogWriter
 from .io.parquet_raw import first_line
 from .io.raw_open import open_source
-from .io.timing import Timing, epoch_offset, seconds, shift
+from .io.timing import TIME_NAMES, TIME_UNITS, Timing, epoch_offset, seconds, shift
 from .layout import load_layout
 
 __all__ = ["ingest", "IngestResult", "TIME_NAMES", "TIME_UNITS"]
-
-TIME_NAMES = ("t_s", "t", "time", "timestamp")
-TIME_UNITS = {"s": 1, "ms": 10**3, "us": 10**6, "µs": 10**6, "μs": 10**6, "ns": 10**9}
 
 
 @dataclass(frozen=True)

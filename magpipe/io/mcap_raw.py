@@ -29,15 +29,15 @@ import numpy as np
 
 from ..errors import FormatError, InputError
 from .field_path import format_path, match_path, parse_path, split_topic
+from .log import REFERENCE
 from .mcap_decode import JsonDecoder, decoder_for
 from .mcap_records import MAGIC, Batch, Messages, iter_records
 from .ref_interp import RefTrack
+from .timing import TIME_NAMES, TIME_UNITS
 
 __all__ = ["McapSource", "LOG_TIME", "MAGIC"]
 
 LOG_TIME = "(log_time)"  # the pseudo-column of message log times, int64 ns
-TIME_NAMES = ("t_s", "t", "time", "timestamp")
-REFERENCE = ("x_mm", "y_mm", "theta_rad", "z_mm")
 _STAMPS = (("sec", "nanosec"), ("secs", "nsecs"), ("seconds", "nanos"))
 # message data read ahead to find each topic's first message: at least 4 MB (a topic whose
 # channel is first written later than that is not seen), at most 64 MB
@@ -535,4 +535,4 @@ def _cat(a, b):
 
 
 def _div(unit):
-    return {"s": 1, "ms": 1e3, "us": 1e6, "ns": 1e9}[unit]
+    return float(TIME_UNITS[unit])

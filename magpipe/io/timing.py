@@ -6,7 +6,10 @@ import math
 
 import numpy as np
 
-__all__ = ["seconds", "epoch_offset", "shift", "Timing", "EPOCH_MIN_S"]
+__all__ = ["seconds", "epoch_offset", "shift", "Timing", "EPOCH_MIN_S", "TIME_NAMES", "TIME_UNITS"]
+
+TIME_NAMES = ("t_s", "t", "time", "timestamp")  # a time column or field found by name
+TIME_UNITS = {"s": 1, "ms": 10**3, "us": 10**6, "µs": 10**6, "μs": 10**6, "ns": 10**9}
 
 
 def seconds(t, div):
