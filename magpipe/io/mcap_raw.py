@@ -23,17 +23,15 @@ In errors, "row N" is the N-th message of the readings topic and "column" the fi
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..errors import FormatError, InputError
 from .field_path import format_path, match_path, parse_path, split_topic
 from .log import REFERENCE
-from .mcap_decode import JsonDecoder, decoder_for
-from .mcap_records import MAGIC, Batch, Messages, iter_records
-from .ref_interp import RefTrack
-from .timing import TIME_NAMES, TIME_UNITS
+from .mcap_decode import decoder_for
+from .mcap_records import MAGIC, Messages, iter_records
+from .mcap_stream import TopicMerge
+from .timing import TIME_NAMES
 
 __all__ = ["McapSource", "LOG_TIME", "MAGIC"]
 
@@ -104,8 +102,7 @@ class McapSource:
         self.max_ref_gap_s = None
         self._it = iter_records(stream, label, size)
         self._schemas, self._channels, self._topics = {}, {}, {}
-        self._ahead, self._skipped, self._ref_lost = [], 0, 0
-        self._gap_used = None
+        self._ahead, self._merge = [], None
         self._read_ahead()
 
     # -- reading -------------------------------------------------------------------------------
@@ -337,202 +334,46 @@ class McapSource:
 
     @property
     def notes(self):
+        m = self._merge
+        if m is None:
+            return ()
         lines = []
-        if self._skipped:
-            n = self._skipped
-            lines.append(f"skipped {n} MCAP message{'s' if n != 1 else ''} of other topics")
-        for name, refs in getattr(self, "_tracks", {}).items():
-            gap = "" if self._gap_used is None else f"{1e3 * self._gap_used:.6g} ms"
+        if m.skipped:
+            lines.append(f"skipped {m.skipped} MCAP message{'s' if m.skipped != 1 else ''} of other topics")
+        for name, refs in self._tracks.items():
+            gap = "" if m.gap_s is None else f"{1e3 * m.gap_s:.6g} ms"
             lines.append(
                 f"reference {', '.join(refs)} from {name}, interpolated to the readings' times: "
-                f"{self._ref_lost} sample{'s' if self._ref_lost != 1 else ''} farther than {gap} "
+                f"{m.ref_lost} sample{'s' if m.ref_lost != 1 else ''} farther than {gap} "
                 "from the reference messages either side (or outside their span) left without (NaN)"
             )
         return tuple(lines)
 
     # -- streaming -----------------------------------------------------------------------------
 
-    def _decode(self, top, batch, accs, row0, required=()):
-        """Columns of ``accs`` over the messages of ``batch``: float64 numbers, int64 ns times."""
-        paths = []
-        for a in accs:
-            paths.extend(a[1:])
-        try:
-            if isinstance(top.decoder, JsonDecoder):
-                req = [a[1] for a in accs if a in required and a[0] == "num"]
-                cols = top.decoder.columns(batch, paths, req)
-            else:
-                cols = top.decoder.columns(batch, paths)
-        except FormatError as exc:
-            raise self._row_error(top, exc, row0, accs) from None
-        out, k = [], 0
-        for a in accs:
-            if a[0] == "log":
-                out.append(batch.log_time)
-                continue
-            if a[0] == "stamp":
-                s, ns = cols[k], cols[k + 1]
-                k += 2
-                whole = all(
-                    c.dtype.kind in "iu" or (np.isfinite(c).all() and (c == np.trunc(c)).all())
-                    for c in (s, ns)
-                )  # JSON numbers come as float64: exact below 2**53
-                if whole:
-                    out.append(s.astype(np.int64) * 1_000_000_000 + ns.astype(np.int64))
-                else:
-                    out.append(s * 1e9 + ns)
-                continue
-            out.append(cols[k].astype(np.float64, copy=False) if a not in required else cols[k])
-            k += 1
-        return out
-
-    def _row_error(self, top, exc, row0, accs):
-        index = getattr(exc, "index", None)
-        steps = getattr(exc, "path_steps", None)
-        column = None if steps is None else format_path(steps)
-        if top is self._readings:
-            row = None if index is None else row0 + index + 1
-            detail = exc.detail
-            if detail == "none":
-                used = [format_path(a[1]) for a in accs if a[0] == "num" and a is not accs[0]]
-                detail = (
-                    f"message on topic {top.name} has none of the fields {', '.join(used)}; "
-                    "give the topic of the Hall samples"
-                )
-            return FormatError(detail, path=self.label, row=row, column=column)
-        at = "" if index is None else f" message {row0 + index + 1}"
-        return FormatError(f"topic {top.name}{at}: {exc.detail}", path=self.label, column=column)
-
-    def _rel_s(self, raw, acc):
-        div = 1e9 if acc[0] in ("log", "stamp") else _div(self._time_unit)
-        if raw.dtype.kind in "iu" and self._origin_div == div and isinstance(self._origin, int):
-            return (raw - self._origin) / div
-        return raw / div - self._origin / self._origin_div
-
     def batches(self, wanted, batch_rows=65536, required=()):
         """Yield ``(rows, {key: array})`` of the readings topic, reference interpolated."""
-        rtop = self._readings
-        keys = [k for k in dict.fromkeys(wanted) if self._specs[k][0] == rtop.name]
-        accs = [self._specs[k][1] for k in keys]
-        req = [self._specs[k][1] for k in required]
-        racc = self._time_acc[rtop.name][0]
-        if racc not in accs:
-            accs.append(racc)
-        tracks = {}
-        for name, refs in self._tracks.items():
-            ref_keys = [k for k in wanted if self._specs[k][0] == name]
-            tracks[name] = (
-                RefTrack([r for r in refs], self.label, name),
-                [self._specs[k][1] for k in ref_keys],
-                self._time_acc[name],
-            )
-        ids = {name: np.array(sorted(self._topics[name].ids)) for name in [rtop.name, *tracks]}
-        pend = {name: Batch() for name in ids}
-        done = dict.fromkeys(pend, 0)
-        held, row0, self._origin = None, 0, None
-
-        def decode_refs():
-            for name, (track, raccs, (tacc, tname)) in tracks.items():
-                batch = pend[name]
-                if not len(batch):
-                    continue
-                cols = self._decode(self._topics[name], batch, [tacc, *raccs], done[name])
-                done[name] += len(batch)
-                pend[name] = Batch()
-                if self._origin is not None:
-                    track.add(
-                        self._rel_s(cols[0], tacc), dict(zip(track.names, cols[1:], strict=True)), tname
-                    )
-                else:  # before the first reading: keep them raw until the origin is known
-                    track._raw = [*getattr(track, "_raw", []), (cols[0], cols[1:])]
-
-        def decode_readings():
-            nonlocal held, row0
-            batch = pend[rtop.name]
-            if not len(batch):
-                return
-            cols = self._decode(rtop, batch, accs, row0, req)
-            pend[rtop.name] = Batch()
-            n = len(batch)
-            t = cols[accs.index(racc)]
-            if self._origin is None:
-                first = t[0]
-                self._origin = int(first) if t.dtype.kind in "iu" else float(first)
-                self._origin_div = 1e9 if racc[0] in ("log", "stamp") else _div(self._time_unit)
-                for track, _raccs, (tacc, tname) in tracks.values():
-                    for traw, vals in getattr(track, "_raw", []):
-                        track.add(self._rel_s(traw, tacc), dict(zip(track.names, vals, strict=True)), tname)
-                    track._raw = []
-            rows = np.arange(row0 + 1, row0 + n + 1, dtype=np.int64)
-            row0 += n
-            part = (rows, dict(zip(keys, cols[: len(keys)], strict=True)), self._rel_s(t, racc))
-            held = part if held is None else _cat(held, part)
-
-        def emit(final):
-            nonlocal held
-            if held is None:
-                return None
-            rows, cols, trel = held
-            n = len(rows)
-            if tracks and not final:  # readings wait for the reference messages after them
-                n = int(np.searchsorted(trel, min(tr[0].last_t for tr in tracks.values()), side="right"))
-                n = max(n, len(rows) - 2 * batch_rows)  # not forever: a reference that stopped
-            if n == 0:
-                return None
-            out = (rows[:n], {k: v[:n] for k, v in cols.items()})
-            if tracks:
-                gap = self._gap(trel, tracks)
-                for track, _raccs, _t in tracks.values():
-                    vals, lost = track.at(trel[:n], gap)
-                    self._ref_lost += int(lost.sum())
-                    for ref, v in vals.items():
-                        out[1][self._ref_keys[ref]] = v
-                    track.trim(trel[n] if n < len(rows) else trel[n - 1])
-            held = None if n == len(rows) else (rows[n:], {k: v[n:] for k, v in cols.items()}, trel[n:])
-            return out
-
+        rname = self._readings.name
+        wanted = list(dict.fromkeys(wanted))
+        keys = [k for k in wanted if self._specs[k][0] == rname]
+        tracks = {
+            name: (refs, [self._specs[k][1] for k in wanted if self._specs[k][0] == name])
+            for name, refs in self._tracks.items()
+        }
+        self._merge = merge = TopicMerge(
+            self.label,
+            {name: self._topics[name] for name in [rname, *tracks]},
+            rname,
+            {k: self._specs[k][1] for k in keys},
+            [self._specs[k][1] for k in required],
+            tracks,
+            self._ref_keys,
+            self._time_acc,
+            self._time_unit,
+            self.max_ref_gap_s,
+            batch_rows,
+        )
         for rec in self._records():
-            if not isinstance(rec, Messages):
-                continue
-            used = 0
-            for name, cids in ids.items():
-                idx = np.flatnonzero(np.isin(rec.channel, cids))
-                pend[name].add(rec, idx)
-                used += len(idx)
-            self._skipped += len(rec.size) - used
-            if len(pend[rtop.name]) >= batch_rows:
-                decode_readings()
-                decode_refs()
-                out = emit(final=False)
-                if out is not None:
-                    yield out
-        decode_readings()
-        decode_refs()
-        out = emit(final=True)
-        if out is not None:
-            yield out
-
-    def _gap(self, trel, tracks):
-        if self._gap_used is None:
-            if self.max_ref_gap_s is not None:
-                self._gap_used = self.max_ref_gap_s
-            else:
-                d = np.diff(trel)
-                slow = max(
-                    [float(np.median(d)) if len(d) else 0.0]
-                    + [tr[0].median_interval() for tr in tracks.values()]
-                )
-                self._gap_used = 2 * slow if math.isfinite(slow) else math.inf
-        return self._gap_used
-
-
-def _cat(a, b):
-    return (
-        np.concatenate([a[0], b[0]]),
-        {k: np.concatenate([a[1][k], b[1][k]]) for k in a[1]},
-        np.concatenate([a[2], b[2]]),
-    )
-
-
-def _div(unit):
-    return float(TIME_UNITS[unit])
+            if isinstance(rec, Messages) and merge.route(rec) >= batch_rows:
+                yield from merge.flush(final=False)
+        yield from merge.flush(final=True)
