@@ -13,8 +13,9 @@ is one sample.
   stamp such as ``header.stamp``, ``sec`` + ``nanosec`` read as integer ns), else the first of
   ``t_s``, ``t``, ``time``, ``timestamp`` the topic has, else the message log time (ns).
 - Reference fields from another topic are interpolated to the readings' times
-  (:mod:`magpipe.io.ref_interp`); farther than ``max_ref_gap_s`` from a reference message
-  (default two sample intervals of the slower topic), NaN, counted in the notes.
+  (:mod:`magpipe.io.ref_interp`, :mod:`magpipe.io.mcap_stream`); farther than
+  ``max_ref_gap_s`` from the reference messages either side (default two sample intervals of
+  the slower topic), NaN, counted in the notes.
 - Messages are read in file order (bounded memory, no reliance on the summary a truncated file
   lacks); each topic's times must increase.  Other topics are skipped and counted.
 
