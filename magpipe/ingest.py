@@ -456,6 +456,7 @@ def _run(src, plan, layout, output, unit, scale, batch_rows, topic):
         "columns": columns,
         "scale": scale,
     }
+    topic = getattr(src, "readings_topic", topic)  # MCAP: the topic the readings came from
     if topic is not None:
         source_meta["topic"] = topic
     nan_counts = np.zeros(len(layout.channels), dtype=np.int64)

@@ -264,7 +264,7 @@ class McapSource:
 
     def plan(self, layout, explicit, time_cols, time_unit):
         """(time key, time name, channel keys, {reference: key}) of the readings and reference."""
-        rname = self._readings_topic(layout, explicit)
+        rname = self.readings_topic = self._readings_topic(layout, explicit)
         readings = self._use(rname)
         self._time_unit = time_unit
         times = {}
