@@ -110,6 +110,10 @@ def stamp(ns):
     return {"sec": int(ns) // 10**9, "nanosec": int(ns) % 10**9}
 
 
+def header(ns, frame_id):
+    return {"stamp": stamp(ns), "frame_id": frame_id}
+
+
 def events(truth, drop=None):
     """(log_time, topic, i) in log-time order; each message logged 50 us after its stamp."""
     t_ns, _, ref_ns = truth
@@ -296,6 +300,7 @@ def test_each_encoding_round_trips(tmp_path, truth, kind):
     assert result.rows == len(truth[0])
     assert result.columns["A_x"] == "data[0]"
     assert result.columns["x_mm"].startswith("/reference:")
+    assert read_log(out).meta["source"]["topic"] == "/hall"
     assert any("0 samples farther than" in n for n in result.notes)
 
 
@@ -466,3 +471,145 @@ def test_undecodable_encoding_and_damaged_messages(tmp_path, truth):
     assert str(e.value) == (
         f"{tmp_path / 'cut.mcap'} row 300: message shorter than its schema hall_msgs/msg/Hall says (64 bytes)"
     )
+
+
+def test_reference_topic_named_like_the_reference_maps_itself(tmp_path, truth):
+    """A JSON reference topic with x_mm, y_mm, theta_rad fields, stopping before the readings do."""
+    from mcap.writer import Writer
+
+    t_ns, readings, ref_ns = truth
+    ref_ns = ref_ns[ref_ns < t_ns[400]]
+    x, y, th = pose(rel_s(ref_ns))
+    with open(tmp_path / "named.mcap", "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("any", "jsonschema", b"{}")
+        hall, ref = w.register_channel("/hall", "json", sid), w.register_channel("/ref", "json", sid)
+        msgs = [
+            (int(t), hall, dict(zip(CHANNELS, readings[i].tolist(), strict=True))) for i, t in enumerate(t_ns)
+        ]
+        msgs += [
+            (int(t), ref, {"x_mm": float(x[i]), "y_mm": float(y[i]), "theta_rad": float(th[i])})
+            for i, t in enumerate(ref_ns)
+        ]
+        for log_time, cid, doc in sorted(msgs, key=lambda m: m[0]):
+            w.add_message(cid, log_time=log_time, data=json.dumps(doc).encode(), publish_time=log_time)
+        w.finish()
+    out = tmp_path / "log.parquet"
+    result = ingest(tmp_path / "named.mcap", "kawato3", out, batch_rows=40)
+    lost = t_ns > ref_ns[-1]
+    check_against_truth(out, truth, lost)
+    assert result.reference == ("x_mm", "y_mm", "theta_rad")
+    assert result.columns["x_mm"] == "/ref:x_mm"
+    assert f"{lost.sum()} samples farther than" in result.notes[-1]
+
+
+# -- through the command line ----------------------------------------------------------------
+
+
+def test_cli_ros2_example(cli, tmp_path, truth):
+    raw = write_ros2(tmp_path / "run.mcap", truth)
+    out = tmp_path / "log.parquet"
+    maps = [a for m in MAP for a in ("--map", m)]
+    r = cli("ingest", raw, "--layout", "kawato3", *maps, "--time-col", "header.stamp", "-o", out)
+    assert r.exit_code == 0, r.stderr
+    check_against_truth(out, truth)
+    assert "reference x_mm, y_mm, theta_rad from /reference, interpolated" in r.stderr
+    # one stamp per topic, the gap given
+    r = cli(
+        "ingest", raw, "--layout", "kawato3", *maps, "--time-col", "/hall:header.stamp",
+        "--time-col", "/reference:header.stamp", "--max-ref-gap-ms", "4", "-o", out,
+    )  # fmt: skip
+    assert r.exit_code == 0, r.stderr
+    check_against_truth(out, truth)
+    assert "0 samples farther than 4 ms" in r.stderr
+
+
+def test_cli_errors(cli, tmp_path, truth):
+    raw = write_ros2(tmp_path / "r.mcap", truth)
+    out = tmp_path / "log.parquet"
+    maps = [a for m in MAP[:6] for a in ("--map", m)]
+
+    def fails(*args, code=1):
+        r = cli("ingest", raw, "--layout", "kawato3", *args, "-o", out)
+        assert r.exit_code == code, r.stderr
+        assert r.stderr.count("\n") == 1 or code == 2
+        return r.stderr
+
+    fields = "header.stamp.sec, header.stamp.nanosec, header.frame_id (string), data[0..5]"
+    assert fails(*maps[:-2], "--map", "C_y=/hall:data[6]") == (
+        f"Error: {raw} column data[6]: topic /hall has no field data[6] (from --map C_y=/hall:data[6]); "
+        f"its fields: {fields}\n"
+    )
+    assert fails(*maps, "--time-col", "/hall:header.time") == (
+        f"Error: {raw} column header.time: topic /hall has no field header.time (--time-col); "
+        f"its fields: {fields}\n"
+    )
+    assert fails(*maps, "--map", "x_mm=/odom:pose.x") == (
+        f"Error: {raw}: no messages on topic /odom; topics: /reference (cdr), /hall (cdr)\n"
+    )
+    assert fails(*maps, "--topic", "/reference") == (
+        f"Error: {raw}: --topic /reference and the channels' --map (topic /hall) disagree; give one\n"
+    )
+    assert fails("--topic", "/reference").startswith(
+        f"Error: {raw} column A_x: missing channel field A_x (layout kawato3); the fields of topic /reference"
+    )
+    assert fails().startswith(
+        f"Error: {raw}: no topic has fields named like the channels of layout kawato3 (A_x, A_y, B_x, B_y, "
+        "C_x, C_y); topics: /reference (cdr), /hall (cdr); give the topic, e.g. --map A_x=TOPIC:FIELD"
+    )
+    assert "Invalid value for '--max-ref-gap-ms'" in fails(*maps, "--max-ref-gap-ms", "0", code=2)
+    assert not out.exists()
+
+
+def test_damaged_ros2_files_fail_in_one_line(tmp_path_factory):
+    """Bytes flipped, overwritten, inserted or cut in an uncompressed ROS 2 MCAP with a reference
+    topic: a log or one MagpipeError line, never another exception, never a file left behind."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+    from mcap.writer import CompressionType
+    from mcap_ros2.writer import Writer
+
+    from magpipe.errors import MagpipeError
+
+    d = tmp_path_factory.mktemp("fuzz")
+    with open(d / "seed.mcap", "wb") as fh:
+        w = Writer(fh, compression=CompressionType.NONE, chunk_size=2048, enable_crcs=False)
+        hs = w.register_msgdef("hall_msgs/msg/Hall", HALL_MSG)
+        ps = w.register_msgdef("stage_msgs/msg/StagePose", POSE_MSG)
+        for i in range(60):
+            ns = EPOCH_NS + i * 1_000_000
+            w.write_message(
+                "/hall", hs, {"header": header(ns, "h" * (i % 3)), "data": [i / 10] * 6}, log_time=ns
+            )
+            if i % 4 == 0:
+                pos = {"position": {"x": i / 10, "y": 1.0, "z": 0.0}, "orientation": {}}
+                w.write_message(
+                    "/reference", ps, {"header": header(ns + 1, "w"), "pose": pos}, log_time=ns + 1
+                )
+        w.finish()
+    seed = (d / "seed.mcap").read_bytes()
+
+    @settings(max_examples=80, deadline=None, derandomize=True, database=None,
+              suppress_health_check=list(HealthCheck))  # fmt: skip
+    @given(st.lists(st.tuples(st.integers(0, len(seed)), st.binary(min_size=1, max_size=6), st.booleans()),
+                    min_size=1, max_size=3))  # fmt: skip
+    def check(ops):
+        data = bytearray(seed)
+        for pos, chunk, cut in ops:
+            if cut:
+                del data[pos:]
+            else:
+                data[pos : pos + len(chunk)] = chunk
+        raw, out = d / "raw.mcap", d / "log.parquet"
+        raw.write_bytes(bytes(data))
+        try:
+            ingest(raw, "kawato3", out, mapping=MAP[:8], time_col="header.stamp", batch_rows=16)
+        except MagpipeError as exc:
+            assert "\n" not in str(exc)
+            assert not out.exists()
+            return
+        assert len(read_log(out)) > 0
+        out.unlink()
+
+    check()
