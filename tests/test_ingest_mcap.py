@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from magpipe.errors import FormatError, InputError
+from magpipe.errors import InputError
 from magpipe.ingest import ingest
 from magpipe.io.log import read_log
 from magpipe.layout import load_layout
@@ -423,7 +423,28 @@ def test_errors_name_topic_path_and_fields(tmp_path, truth):
     assert not out.exists()
 
 
-def test_undecodable_encoding_and_damaged_messages(tmp_path, truth):
+def _copy(raw, out, change):
+    """Copy an MCAP message by message, ``change(topic, k, data)`` giving each one's new data."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    count = {}
+    with open(raw, "rb") as fh, open(out, "wb") as dst:
+        w = Writer(dst, compression=CompressionType.NONE)
+        w.start()
+        ids = {}
+        for schema, channel, msg in make_reader(fh).iter_messages():
+            if channel.topic not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid)
+            k = count[channel.topic] = count.get(channel.topic, 0) + 1
+            data = change(channel.topic, k, msg.data)
+            w.add_message(ids[channel.topic], log_time=msg.log_time, data=data, publish_time=msg.log_time)
+        w.finish()
+    return out
+
+
+def test_cli_undecodable_encoding_and_damaged_messages(cli, tmp_path, truth):
     from mcap.writer import Writer
 
     with open(tmp_path / "fb.mcap", "wb") as fh:
@@ -433,43 +454,53 @@ def test_undecodable_encoding_and_damaged_messages(tmp_path, truth):
         cid = w.register_channel("/hall", "flatbuffer", sid)
         w.add_message(cid, log_time=1, data=b"\x00\x01", publish_time=1)
         w.finish()
-    with pytest.raises(FormatError) as e:
-        ingest(tmp_path / "fb.mcap", "kawato3", tmp_path / "log.parquet")
-    assert str(e.value) == (
-        f"{tmp_path / 'fb.mcap'}: topic /hall: cannot decode messages of encoding 'flatbuffer' with schema "
-        "stage.Hall (flatbuffer); magpipe reads json, cdr (ros2msg, ros2idl), ros1 (ros1msg) and protobuf"
+    out = tmp_path / "log.parquet"
+
+    def fails(raw, *args):
+        r = cli("ingest", raw, "--layout", "kawato3", *args, "-o", out)
+        assert r.exit_code == 1, r.stderr
+        assert not out.exists()
+        return r.stderr
+
+    assert fails(tmp_path / "fb.mcap") == (
+        f"Error: {tmp_path / 'fb.mcap'}: topic /hall: cannot decode messages of encoding 'flatbuffer' with "
+        "schema stage.Hall (flatbuffer); magpipe reads json, cdr (ros2msg, ros2idl), ros1 (ros1msg) and "
+        "protobuf\n"
     )
-    # a CDR message cut short, the 300th on /hall
-    t_ns, readings, _ = truth
+    raw = write_ros2(tmp_path / "ok.mcap", truth)
+    maps = [a for m in MAP for a in ("--map", m)]
+    cut = _copy(
+        raw, tmp_path / "cut.mcap", lambda topic, k, d: d[:-12] if (topic, k) == ("/hall", 300) else d
+    )
+    assert fails(cut, *maps) == (
+        f"Error: {cut} row 300: message shorter than its schema hall_msgs/msg/Hall says (64 bytes)\n"
+    )
+    size = {}
+    cut = _copy(
+        raw,
+        tmp_path / "cut_ref.mcap",
+        lambda t, k, d: size.setdefault(k, d[:-12]) if (t, k) == ("/reference", 50) else d,
+    )
+    assert fails(cut, *maps) == (
+        f"Error: {cut}: topic /reference message 50: message shorter than its schema "
+        f"stage_msgs/msg/StagePose says ({len(size[50])} bytes)\n"
+    )
+    # the reference's stamps out of order: its 40th message stamped as its 39th
+    stamps = {}
 
-    def hall(i):
-        return {"header": {"stamp": stamp(t_ns[i]), "frame_id": "head"}, "data": readings[i].tolist()}
+    def swap(topic, k, d):
+        if topic == "/reference" and k in (39, 40):
+            stamps[k] = d[4:12]
+            if k == 40:
+                return d[:4] + stamps[39] + d[12:]
+        return d
 
-    raw = write_ros2(tmp_path / "ok.mcap", truth, hall=hall)
-    from mcap_ros2._dynamic import serialize_dynamic
-
-    enc = serialize_dynamic("hall_msgs/msg/Hall", HALL_MSG)["hall_msgs/msg/Hall"]
-    good = enc(hall(299))
-    # copied message by message, the 300th cut by 12 bytes
-    from mcap.reader import make_reader
-    from mcap.writer import CompressionType
-    from mcap.writer import Writer as W2
-
-    with open(raw, "rb") as fh, open(tmp_path / "cut.mcap", "wb") as out:
-        w = W2(out, compression=CompressionType.NONE)
-        w.start()
-        ids = {}
-        for schema, channel, msg in make_reader(fh).iter_messages():
-            if channel.topic not in ids:
-                sid = w.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.topic] = w.register_channel(channel.topic, channel.message_encoding, sid)
-            data = msg.data[:-12] if msg.data == good else msg.data
-            w.add_message(ids[channel.topic], log_time=msg.log_time, data=data, publish_time=msg.log_time)
-        w.finish()
-    with pytest.raises(FormatError) as e:
-        ingest(tmp_path / "cut.mcap", "kawato3", tmp_path / "log.parquet", mapping=MAP, batch_rows=64)
-    assert str(e.value) == (
-        f"{tmp_path / 'cut.mcap'} row 300: message shorter than its schema hall_msgs/msg/Hall says (64 bytes)"
+    bad = _copy(raw, tmp_path / "order.mcap", swap)
+    got = fails(bad, *maps, "--time-col", "header.stamp")
+    t39 = rel_s(truth[2][38]) - rel_s(truth[0][0])
+    assert got == (
+        f"Error: {bad}: topic /reference message 40: header.stamp must increase to interpolate the "
+        f"reference; got {t39!r} s after {t39!r} s (from the first reading)\n"
     )
 
 

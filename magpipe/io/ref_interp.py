@@ -46,7 +46,7 @@ class RefTrack:
         bad = np.flatnonzero(np.diff(prev) <= 0) if len(prev) > 1 else []
         if len(bad):
             i = int(bad[0])
-            row = self.seen + i + (0 if len(self.t_s) else 1)
+            row = self.seen + i + (1 if len(self.t_s) else 2)  # 1-based, of the later message
             raise InputError(
                 f"topic {self.topic} message {row}: {time_name} must increase to interpolate the "
                 f"reference; got {prev[i + 1]!r} s after {prev[i]!r} s (from the first reading)",
