@@ -497,7 +497,7 @@ def test_cli_undecodable_encoding_and_damaged_messages(cli, tmp_path, truth):
 
     bad = _copy(raw, tmp_path / "order.mcap", swap)
     got = fails(bad, *maps, "--time-col", "header.stamp")
-    t39 = rel_s(truth[2][38]) - rel_s(truth[0][0])
+    t39 = float((truth[2][38] - truth[0][0]) / 1e9)  # from the first reading
     assert got == (
         f"Error: {bad}: topic /reference message 40: header.stamp must increase to interpolate the "
         f"reference; got {t39!r} s after {t39!r} s (from the first reading)\n"

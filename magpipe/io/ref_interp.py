@@ -49,7 +49,8 @@ class RefTrack:
             row = self.seen + i + (1 if len(self.t_s) else 2)  # 1-based, of the later message
             raise InputError(
                 f"topic {self.topic} message {row}: {time_name} must increase to interpolate the "
-                f"reference; got {prev[i + 1]!r} s after {prev[i]!r} s (from the first reading)",
+                f"reference; got {float(prev[i + 1])!r} s after {float(prev[i])!r} s "
+                "(from the first reading)",
                 path=self.label,
             )
         self.seen += len(t_s)
