@@ -219,7 +219,7 @@ class CalTable:
 
     def apply(self, trajectory, path="<caltable>"):
         """Return a new in-memory Trajectory with the table applied (checks as apply_cal)."""
-        from .estimate import Trajectory
+        from .io.trajectory import Trajectory
 
         self.check_trajectory(trajectory.meta, "<trajectory>", path)
         cols = self.apply_columns(trajectory.columns)
@@ -256,7 +256,7 @@ class CalTable:
 
     def check_compatible(self, model, path="<caltable>"):
         """Raise ModelError when the table was built for another model or layout (unless forced)."""
-        from .estimate import model_fingerprint
+        from .field.model import model_fingerprint
 
         self._check(model_fingerprint(model), model.layout.to_dict(), path, "the model")
 
@@ -388,7 +388,7 @@ def load_caltable(path, outside=None, force=False):
 
 def _traj_source(trajectory):
     """(meta, batches factory, label) of a trajectory path or in-memory Trajectory."""
-    from .estimate import TRAJ_FORMAT, Trajectory
+    from .io.trajectory import TRAJ_FORMAT, Trajectory
 
     if isinstance(trajectory, Trajectory):
         meta = trajectory.meta
@@ -840,8 +840,8 @@ def apply_cal(trajectory, caltable, output, *, outside=None, force=False):
     force : apply to a run of another model or layout, or an already corrected one
     """
     from .atomic import check_not_input
-    from .estimate import TRAJ_FORMAT
     from .io.table import TableWriter, iter_batches, open_table
+    from .io.trajectory import TRAJ_FORMAT
 
     check_not_input(output, [trajectory, caltable])
     pf, meta = open_table(trajectory, TRAJ_FORMAT)

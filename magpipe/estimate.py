@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError, ModelError
+from .errors import InputError
 from .field.model import load_model
-from .io.log import iter_log
+from .io.log import iter_log, log_batches
+from .io.trajectory import TRAJ_FORMAT, Trajectory
 from .screen import StuckScreen
 from .solvers import common as C
 from .solvers.base import SolverSettings, get_solver
@@ -24,39 +25,7 @@ from .solvers.base import SolverSettings, get_solver
 # Parquet pages read and written); 100k keeps a run of any length near 400 MB
 BATCH_ROWS = 100_000
 
-__all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT", "check_model_fits_log"]
-
-TRAJ_FORMAT = "magpipe.trajectory/1"
-TRAJ_COLUMNS = (
-    "t_s",
-    "x_mm",
-    "y_mm",
-    "theta_rad",
-    "periods_x",
-    "periods_y",
-    "residual_rms_v",
-    "iterations",
-    "std_x_mm",
-    "std_y_mm",
-    "std_theta_rad",
-    "valid",
-    "flags",
-    "nis",
-)
-
-
-@dataclass
-class Trajectory:
-    """An estimated trajectory in memory: ``columns`` (name -> (N,) array) and ``meta``."""
-
-    columns: dict
-    meta: dict = field(default_factory=dict)
-
-    def __getitem__(self, name):
-        return self.columns[name]
-
-    def __len__(self):
-        return len(self.columns["t_s"])
+__all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT"]
 
 
 @dataclass
@@ -103,38 +72,6 @@ EVENT_NAMES = (
     "invalid",
     "period_uncertain",
 )
-
-
-def check_model_fits_log(model, layout, log_path="<log>", model_path="<model>"):
-    """Raise ModelError when a model was fitted for another layout than the log's."""
-    ml = model.layout
-    if tuple(ml.channels) != tuple(layout.channels):
-        missing = [c for c in ml.channels if c not in layout.channels]
-        extra = [c for c in layout.channels if c not in ml.channels]
-        what = (
-            f"channel {missing[0]} is not in the log"
-            if missing
-            else f"the log has channel {extra[0]} the model does not know"
-            if extra
-            else "the channels are in another order"
-        )
-        raise ModelError(
-            f"model {model_path} was fitted for layout {ml.name} "
-            f"({', '.join(ml.channels)}); log {log_path} has layout {layout.name} "
-            f"({', '.join(layout.channels)}): {what}",
-            path=model_path,
-        )
-    for a, b in zip(ml.sensors, layout.sensors, strict=True):
-        if abs(a.x_mm - b.x_mm) > 1e-6 or abs(a.y_mm - b.y_mm) > 1e-6:
-            raise ModelError(
-                f"sensor {a.id} sits at ({b.x_mm}, {b.y_mm}) mm in log {log_path} "
-                f"but at ({a.x_mm}, {a.y_mm}) mm in the model's layout",
-                path=model_path,
-            )
-    if abs(ml.pitch_mm - layout.pitch_mm) > 1e-9:
-        raise ModelError(
-            f"pitch {layout.pitch_mm} mm in the log, {ml.pitch_mm} mm in the model", path=model_path
-        )
 
 
 def _prepare(model, solver_name, settings, noise_v, gap_mm):
@@ -188,7 +125,7 @@ def _columns(t, out, pitch, zero_x, zero_y, amp):
 
 
 def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total, caltable=None):
-    fingerprint = model_fingerprint(model)  # of the model as given, before noise or gap
+    fingerprint = model.fingerprint()  # of the model as given, before noise or gap
     model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
     arrays = model.arrays()
     lay = model.layout
@@ -299,21 +236,6 @@ class _GapCount:
         ]
 
 
-def model_fingerprint(model):
-    """A short hash of a model's coefficients, to tell models apart in metadata."""
-    import hashlib
-    import json
-
-    cached = model.__dict__.get("_fingerprint")  # models are frozen: hash once
-    if cached is None:
-        doc = model.to_dict()
-        for key in ("fit", "noise_v", "symmetry"):  # statistics and what follows from the field
-            doc.pop(key, None)
-        cached = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
-        object.__setattr__(model, "_fingerprint", cached)
-    return cached
-
-
 def _log_gap(log, model, gap_mm):
     """The gap to evaluate the model at: as given, else a log's constant z_mm column."""
     if gap_mm is not None or "z_mm" not in log.reference or not len(log):
@@ -327,11 +249,6 @@ def _log_gap(log, model, gap_mm):
     ):
         return float(z[0])
     return None
-
-
-def _log_batches(log, batch_rows):
-    for i in range(0, len(log), batch_rows):
-        yield log.slice(slice(i, i + batch_rows))
 
 
 def estimate_log(
@@ -349,11 +266,11 @@ def estimate_log(
     gap_mm : air gap to evaluate the model at (default: the gap it was fitted at)
     """
     model = load_model(model)
-    check_model_fits_log(model, log.layout)
+    model.check_fits(log.layout)
     gap_mm = _log_gap(log, model, gap_mm)
     parts = []
     info, stats = _run(
-        _log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm, parts.append, None, len(log)
+        log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm, parts.append, None, len(log)
     )
     if len(parts) == 1:
         cols = parts[0]
@@ -396,7 +313,7 @@ def estimate(
     first = next(batches, None)
     if first is None:
         raise InputError("the log has no samples", path=log_path)
-    check_model_fits_log(model, first.layout, log_path, model_path)
+    model.check_fits(first.layout, log_path, model_path)
     gap_mm = _log_gap(first, model, gap_mm)
     total = pq.ParquetFile(str(log_path)).metadata.num_rows
     cal = None

@@ -37,7 +37,8 @@ import numpy as np
 
 from .errors import InputError, ModelError
 from .field.basis import sensor_world_xy
-from .field.model import FieldModel, ResidualMap, _world_components, load_model
+from .field.model import FieldModel, ResidualMap, load_model
+from .field.model import world_components as _world_components
 from .io.log import Log, iter_log
 
 __all__ = [
@@ -579,7 +580,7 @@ def fit_field_map(
     (the plain model beyond): a pose leaving the maps moves its estimate smoothly, never
     by a jump; the solvers flag it (``F_OUTSIDE_MAP``) from the band's inner edge on.
     """
-    from .estimate import check_model_fits_log
+    from .field.model import check_model_fits_log
 
     path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
     model_path = model_path if model_path is not None else "<model>"
@@ -710,7 +711,7 @@ def _fit_at(
     physical=True,
 ):
     """The maps at one knot spacing (passes 2 and 3 and the solve): a FieldCalResult."""
-    from .estimate import model_fingerprint
+    from .field.model import model_fingerprint
 
     lay = base.layout
     sensors = lay.sensors

@@ -119,7 +119,7 @@ def model_for_layout(model, layout, field_from=None):
     model nor a ``field_from`` sensor to borrow them from, or reads a field component the
     model did not fit for it.
     """
-    from .field.model import _world_components
+    from .field.model import world_components
 
     notes = []
     ml = model.layout
@@ -144,8 +144,8 @@ def model_for_layout(model, layout, field_from=None):
         if src != s.id:
             notes.append(f"sensor {s.id} uses the field of model sensor {src}")
         ms = ml.sensors[index[src]]
-        need = set(_world_components(s.axes))
-        have = set(_world_components(ms.axes))
+        need = set(world_components(s.axes))
+        have = set(world_components(ms.axes))
         if not need <= have:
             raise ModelError(
                 f"sensor {s.id} reads {'/'.join(s.axes)} but the model fitted "

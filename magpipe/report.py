@@ -392,8 +392,8 @@ def _consistency(run):
 
 
 def _load_run(path, index):
-    from .estimate import TRAJ_FORMAT
     from .io.table import iter_batches, open_table
+    from .io.trajectory import TRAJ_FORMAT
 
     pf, meta = open_table(path, TRAJ_FORMAT)
     names = set(pf.schema_arrow.names)
@@ -457,11 +457,10 @@ def _find_model(run, model_path):
 
 def _bound_model(model, run, model_path):
     """The model as the estimate used it: its gap and assumed noise; checked against the layout."""
-    from .estimate import check_model_fits_log, model_fingerprint
     from .layout import Layout
 
     if run.meta.get("layout"):
-        check_model_fits_log(model, Layout.from_dict(run.meta["layout"]), run.path, str(model_path))
+        model.check_fits(Layout.from_dict(run.meta["layout"]), run.path, str(model_path))
     used = run.meta.get("model") or {}
     # the same preparation as estimate's: its gap, then its noise (the fingerprint covers both)
     if used.get("gap_mm") is not None:
@@ -471,7 +470,7 @@ def _bound_model(model, run, model_path):
         model = model.with_noise([noise[ch] for ch in model.channels])
     fp = used.get("fingerprint")
     note = None
-    if fp and fp != model_fingerprint(model):
+    if fp and fp != model.fingerprint():
         note = (
             f"{run.label}: the model for the Cramer-Rao bound ({model_path}) is not the one the estimate used"
         )

@@ -38,18 +38,20 @@ in a 0.4 V field).  ``fit_info["shared"]["residual_rms_v"]`` is the exact model'
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .errors import ModelError
 from .field.basis import basis_matrix, sensor_world_xy
-from .field.model import FieldModel, _world_components, make_terms
-from .fit import FitResult, _check_channels, _check_reference, _num_rows, _ref_batches, _residuals, _subsample
+from .field.model import make_terms, world_components
+from .field.shared_field import SharedField, mixing, shift_matrix
+from .fit_data import FitResult, check_channels, check_reference, first_batch, num_rows, residuals, subsample
+from .fit_per_sensor import select_basis
 from .io.log import Log, read_log
 from .layout import AXES, load_layout
 
-__all__ = ["SharedField", "SharedFitResult", "fit_shared", "transfer", "XY_RATIO_STD", "SHIFT_STD_MM"]
+__all__ = ["SharedFitResult", "fit_shared", "transfer", "XY_RATIO_STD", "SHIFT_STD_MM"]
 
 # a weak gauge is freed where the log fixes it better than pinning would (a mean of a few
 # sensors' 1 % gains or tens of um position errors is off by about this much)
@@ -60,104 +62,6 @@ _BATCH_ROWS = 20_000
 _WARM_SAMPLES = 200_000  # iterate on a strided subsample first, polish on all samples
 _MAX_ITER = 50
 _H_COND_LIMIT = 1e14  # of J^T J (the design's condition number squared)
-
-
-@dataclass(frozen=True)
-class SharedField:
-    """The array's field map and the sensors' calibration: what a shared fit found.
-
-    Attributes
-    ----------
-    basis, harmonics : the Fourier terms (as in FieldModel)
-    pitch_mm, gap_mm : the array's pitch and the gap ``coef_v`` holds at, mm
-    coef_v : ndarray (3, T), world field (Fx, Fy, Fz) at unit gain, V; zero rows unfitted
-    components : tuple of int, world components fitted (0 x, 1 y, 2 z)
-    gain, offset_v : dict channel -> relative gain, offset (V)
-    misalign_rad : dict sensor id -> in-plane axis misalignment, rad (in-plane sensors)
-    position_mm : dict sensor id -> (dx, dy) body-frame position error, mm (empty unless fitted)
-    """
-
-    basis: str
-    harmonics: tuple
-    pitch_mm: float
-    gap_mm: float
-    coef_v: np.ndarray
-    components: tuple
-    gain: dict
-    offset_v: dict
-    misalign_rad: dict
-    position_mm: dict = field(default_factory=dict)
-
-    @property
-    def terms(self):
-        return make_terms(self.basis, self.harmonics)
-
-    def to_dict(self):
-        """Return the JSON form (stored as ``fit_info["shared"]`` of a model)."""
-        return {
-            "basis": self.basis,
-            "harmonics": list(self.harmonics),
-            "pitch_mm": self.pitch_mm,
-            "gap_mm": self.gap_mm,
-            "coef_v": {AXES[j]: self.coef_v[j].tolist() for j in self.components},
-            "gain": dict(self.gain),
-            "offset_v": dict(self.offset_v),
-            "misalign_rad": dict(self.misalign_rad),
-            "position_mm": {k: list(v) for k, v in self.position_mm.items()},
-        }
-
-    @classmethod
-    def from_dict(cls, doc):
-        terms = make_terms(doc["basis"], doc["harmonics"])
-        coef = np.zeros((3, len(terms)))
-        comps = tuple(AXES.index(a) for a in AXES if a in doc["coef_v"])
-        for j in comps:
-            coef[j] = doc["coef_v"][AXES[j]]
-        return cls(
-            doc["basis"],
-            tuple(int(h) for h in doc["harmonics"]),
-            float(doc["pitch_mm"]),
-            float(doc["gap_mm"]),
-            coef,
-            comps,
-            {k: float(v) for k, v in doc["gain"].items()},
-            {k: float(v) for k, v in doc["offset_v"].items()},
-            {k: float(v) for k, v in doc["misalign_rad"].items()},
-            {k: tuple(map(float, v)) for k, v in doc.get("position_mm", {}).items()},
-        )
-
-    @classmethod
-    def from_model(cls, model):
-        """The shared field behind a model from :func:`fit_shared` (or :func:`transfer`)."""
-        doc = model.fit_info.get("shared")
-        if not doc:
-            raise ModelError(
-                "the model is not a shared fit (fit it with shared=True, "
-                "`magpipe fit --shared`): it has no shared field map to transfer"
-            )
-        return cls.from_dict(doc)
-
-    def field_model(self, layout, noise_v):
-        """Return the FieldModel of ``layout`` (sensors found by id in gain/offset/... maps)."""
-        terms, k = self.terms, 2 * np.pi / self.pitch_mm
-        coef = np.zeros((len(layout.sensors), 3, len(terms)))
-        for si, s in enumerate(layout.sensors):
-            mix = _mixing(s, {a: self.gain[f"{s.id}_{a}"] for a in s.axes}, self.misalign_rad.get(s.id, 0.0))
-            a = self.coef_v
-            e = self.position_mm.get(s.id)
-            if e is not None and np.any(e):
-                a = a @ _shift_matrix(terms, k, e[0], e[1]).T
-            coef[si] = mix @ a
-        offset = np.array([self.offset_v[c] for c in layout.channels])
-        return FieldModel(
-            layout=layout,
-            basis=self.basis,
-            harmonics=tuple(self.harmonics),
-            coef=coef,
-            offset_v=offset,
-            noise_v=np.asarray(noise_v, float),
-            gap_mm=self.gap_mm,
-        )
 
 
 @dataclass
@@ -194,36 +98,6 @@ class SharedFitResult(FitResult):
         return "\n".join(lines)
 
 
-def _mixing(sensor, gains, delta):
-    """(3, 3) map from the array's field to the sensor's FieldModel components (theta = 0)."""
-    m = np.zeros((3, 3))
-    if {"x", "y"} & set(sensor.axes):
-        gx = gains.get("x", gains.get("y"))
-        gy = gains.get("y", gx)
-        c, s = np.cos(delta), np.sin(delta)
-        m[0, :2] = gx * c, gx * s
-        m[1, :2] = -gy * s, gy * c
-    if "z" in sensor.axes:
-        m[2, 2] = gains["z"]
-    return m
-
-
-def _shift_matrix(terms, k, dx_mm, dy_mm):
-    """(T, T) matrix S with basis(P + (dx, dy)) = basis(P) @ S (the basis is shift-closed)."""
-    key = (terms.tobytes(), float(k))
-    if key not in _GRID_CACHE:  # a grid over one pitch fine enough to resolve every term
-        n = 2 * int(terms[:, [0, 2]].max()) + 2
-        g = np.arange(n) * (2 * np.pi / k) / n
-        gx, gy = (a.ravel() for a in np.meshgrid(g, g, indexing="ij"))
-        _GRID_CACHE.clear()
-        _GRID_CACHE[key] = gx, gy, np.linalg.pinv(basis_matrix(terms, k, gx, gy))
-    gx, gy, pinv = _GRID_CACHE[key]
-    return pinv @ basis_matrix(terms, k, gx + dx_mm, gy + dy_mm)
-
-
-_GRID_CACHE = {}
-
-
 def _basis_grad(terms, k, px, py):
     """d basis / d Px and d Py (N, T) at world points."""
     m, sx, n, sy = terms.T
@@ -242,7 +116,7 @@ class _Problem:
         self.k = 2 * np.pi / layout.pitch_mm
         self.positions = positions
         n_t, n_c, n_s = len(terms), len(layout.channels), len(layout.sensors)
-        self.comps = sorted(set().union(*(_world_components(s.axes) for s in layout.sensors)))
+        self.comps = sorted(set().union(*(world_components(s.axes) for s in layout.sensors)))
         p = 0
         self.a = {}
         for j in self.comps:
@@ -469,10 +343,10 @@ def _covariance(hh, gm, sigma2):
 def _load(source, max_samples, path):
     """The reference rows as arrays (poses (N, 3), readings (N, C), z_mm (N,) or None)."""
     if isinstance(source, Log):
-        lg = source if len(source) <= max_samples else _subsample(source, max_samples)
+        lg = source if len(source) <= max_samples else subsample(source, max_samples)
     else:
-        lg = read_log(source) if _num_rows(source) <= max_samples else _subsample(source, max_samples)
-    _check_reference(lg, path)
+        lg = read_log(source) if num_rows(source) <= max_samples else subsample(source, max_samples)
+    check_reference(lg, path)
     poses = lg.ref_pose()
     ok = np.all(np.isfinite(poses), axis=1)
     lg = lg.slice(ok)
@@ -490,10 +364,10 @@ def fit_shared(
     basis="separable",
     harmonics=(1, 5),
     *,
+    positions=True,
     gap_mm=None,
     path=None,
     max_samples=2_000_000,
-    positions=True,
 ):
     """Return the shared fit of a log with reference poses (a :class:`SharedFitResult`):
     one field map of the array, each channel's gain and offset, each sensor's misalignment
@@ -517,21 +391,12 @@ def fit_shared(
     shared field; ``model.fit_info["shared"]`` holds the field map, gains, offsets,
     misalignments, their standard errors, the gauge and the exact model's residuals.
     """
-    from .fit import fit_log
-
     path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
-    first = next(iter(_ref_batches(source, 1000)), None)
-    if first is None or not len(first):
-        raise ModelError("the log has no samples", path=path)
-    _check_reference(first, path)
-    layout = first.layout
-    _check_channels(source, layout, path)
-    candidates = []
-    if basis == "auto" or harmonics == "auto":
-        sel = fit_log(source, basis, harmonics, gap_mm=gap_mm, path=path, max_samples=max_samples)
-        basis, harmonics, candidates = sel.model.basis, sel.model.harmonics, sel.candidates
-    harmonics = tuple(sorted(int(h) for h in harmonics))
+    layout = first_batch(source, path).layout
+    check_channels(source, layout, path)
     gap = float(layout.gap_mm if gap_mm is None else gap_mm)
+    basis, harmonics, candidates = select_basis(source, layout, basis, harmonics, gap, path)
+    harmonics = tuple(sorted(int(h) for h in harmonics))
     terms = make_terms(basis, harmonics)
     prob = _Problem(layout, terms, gap, positions)
     lg, data = _load(source, max_samples, path)
@@ -586,7 +451,7 @@ def fit_shared(
     shared = _shared_field(prob, x, basis, harmonics)
     rms = np.sqrt(ss / np.maximum(cnt, 1))
     model = shared.field_model(layout, np.maximum(rms, 1e-9))
-    d_ss, d_cnt = _residuals(lg, model)
+    d_ss, d_cnt = residuals(lg, model)
     d_rms = np.sqrt(d_ss / np.maximum(d_cnt, 1))
     model = replace(model, noise_v=np.maximum(d_rms, 1e-9))
     coef_std = _coef_std(prob, x, cov, basis, harmonics, layout)
@@ -605,7 +470,7 @@ def fit_shared(
         "gauge": gauge,
         "n_params": int(n_free),
         "n_params_per_sensor": int(
-            sum(len(s.axes) + len(terms) * len(_world_components(s.axes)) for s in layout.sensors)
+            sum(len(s.axes) + len(terms) * len(world_components(s.axes)) for s in layout.sensors)
         ),
         "iterations": int(iters),
         "converged": bool(converged),
@@ -658,9 +523,9 @@ def _coef_std(prob, x, cov, basis, harmonics, layout):
     n_t = len(prob.terms)
     jac = np.zeros((len(layout.sensors), 3, n_t, prob.n))
     for si, s in enumerate(layout.sensors):  # linear in the map: F_s = M_s S_s F
-        mix = _mixing(s, {a: sf.gain[f"{s.id}_{a}"] for a in s.axes}, sf.misalign_rad.get(s.id, 0))
+        mix = mixing(s, {a: sf.gain[f"{s.id}_{a}"] for a in s.axes}, sf.misalign_rad.get(s.id, 0))
         e = sf.position_mm.get(s.id, (0.0, 0.0))
-        shift = _shift_matrix(prob.terms, prob.k, *e) if np.any(e) else np.eye(n_t)
+        shift = shift_matrix(prob.terms, prob.k, *e) if np.any(e) else np.eye(n_t)
         for j in range(3):
             for i, ix in prob.a.items():
                 jac[si, j][:, ix] = mix[j, i] * shift
@@ -701,7 +566,7 @@ def transfer(model, layout, *, gain=None, offset_v=None, misalign_rad=None, nois
     old = {s.id: s for s in model.layout.sensors}
     gains, offsets, deltas, pos = {}, {}, {}, {}
     for s in layout.sensors:
-        missing = set(_world_components(s.axes)) - set(sf.components)
+        missing = set(world_components(s.axes)) - set(sf.components)
         if missing:
             raise ModelError(
                 f"sensor {s.id} reads {'/'.join(s.axes)} but the shared field map "

@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import InputError
 from .field.basis import basis_matrix
-from .field.model import FieldModel, _world_components, make_terms
+from .field.model import FieldModel, make_terms, world_components
 from .io.log import LogWriter
 from .layout import load_layout
 from .trajectories import read_trajectory_file, trajectory_poses
@@ -87,7 +87,7 @@ def default_truth_model(layout, basis="separable", harmonics=(1, 5), amplitude_v
     terms = make_terms(basis, harmonics)
     coef = np.zeros((len(layout.sensors), 3, len(terms)))
     for si, s in enumerate(layout.sensors):
-        for j in _world_components(s.axes):
+        for j in world_components(s.axes):
             for t, (m, sx, n, sy) in enumerate(terms):
                 h = max(m, n)
                 a = amplitude_v / h**2

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
+from .io.trajectory import TRAJ_FORMAT
 
 __all__ = ["unwrap_phase", "unwrap_lattice", "unwrap", "UnwrapResult"]
 
@@ -169,7 +170,7 @@ def unwrap(
         raise InputError("missing column t_s", path=path, column="t_s")
     new_meta = {
         **meta,
-        "format": meta.get("format", "magpipe.trajectory/1"),
+        "format": meta.get("format", TRAJ_FORMAT),
         "unwrap": {
             "source": source,
             "pitch_mm": pitch,

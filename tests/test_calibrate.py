@@ -17,10 +17,11 @@ from magpipe.calibrate import (
 )
 from magpipe.crlb import crlb_std, rms_bound
 from magpipe.errors import FormatError, InputError, ModelError
-from magpipe.estimate import Trajectory, estimate, estimate_log
+from magpipe.estimate import estimate, estimate_log
 from magpipe.fit import fit_log
 from magpipe.io.log import read_log
 from magpipe.io.table import read_columns, read_meta
+from magpipe.io.trajectory import Trajectory
 from magpipe.layout import load_layout
 from magpipe.simulate import default_truth_model, simulate
 from magpipe.solvers.base import SolverSettings

@@ -7,8 +7,8 @@ import pytest
 from click.testing import CliRunner
 
 from magpipe.cli import main
-from magpipe.estimate import estimate, model_fingerprint
-from magpipe.field.model import load_model
+from magpipe.estimate import estimate
+from magpipe.field.model import load_model, model_fingerprint
 from magpipe.fit import fit
 from magpipe.io.table import read_columns, read_meta, write_table
 from magpipe.simulate import simulate

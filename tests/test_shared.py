@@ -7,10 +7,11 @@ import pytest
 
 from magpipe.errors import ModelError
 from magpipe.field.model import load_model
+from magpipe.field.shared_field import SharedField
 from magpipe.fit import fit_log
 from magpipe.io.log import Log, read_log
 from magpipe.layout import Layout, Sensor, load_layout
-from magpipe.shared import SharedField, SharedFitResult, fit_shared, transfer
+from magpipe.shared import SharedFitResult, fit_shared, transfer
 from magpipe.simulate import Imperfections, default_truth_model, simulate
 
 IMP = Imperfections(noise_v=1e-3, offset_v=5e-3, gain=0.01, misalign_rad=np.deg2rad(1.0))

@@ -16,7 +16,16 @@ from ..errors import FormatError, ModelError
 from ..layout import AXES, Layout
 from ..schema import read_json, validate
 
-__all__ = ["FieldModel", "ModelArrays", "make_terms", "load_model", "BASES"]
+__all__ = [
+    "FieldModel",
+    "ModelArrays",
+    "make_terms",
+    "load_model",
+    "model_fingerprint",
+    "check_model_fits_log",
+    "world_components",
+    "BASES",
+]
 
 BASES = ("separable", "full")
 FORMAT = "magpipe.model/1"
@@ -256,13 +265,57 @@ class FieldModel:
             raise ModelError(f"noise must be positive and finite; got {noise_v}")
         return replace(self, noise_v=noise)
 
+    def fingerprint(self):
+        """A short hash of the model's coefficients, to tell models apart in metadata."""
+        import hashlib
+
+        cached = self.__dict__.get("_fingerprint")  # models are frozen: hash once
+        if cached is None:
+            doc = self.to_dict()
+            for key in ("fit", "noise_v", "symmetry"):  # statistics and what follows from the field
+                doc.pop(key, None)
+            cached = hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+            object.__setattr__(self, "_fingerprint", cached)
+        return cached
+
+    def check_fits(self, layout, log_path="<log>", model_path="<model>"):
+        """Raise ModelError when the model was fitted for another layout than ``layout`` (a log's)."""
+        ml = self.layout
+        if tuple(ml.channels) != tuple(layout.channels):
+            missing = [c for c in ml.channels if c not in layout.channels]
+            extra = [c for c in layout.channels if c not in ml.channels]
+            what = (
+                f"channel {missing[0]} is not in the log"
+                if missing
+                else f"the log has channel {extra[0]} the model does not know"
+                if extra
+                else "the channels are in another order"
+            )
+            raise ModelError(
+                f"model {model_path} was fitted for layout {ml.name} "
+                f"({', '.join(ml.channels)}); log {log_path} has layout {layout.name} "
+                f"({', '.join(layout.channels)}): {what}",
+                path=model_path,
+            )
+        for a, b in zip(ml.sensors, layout.sensors, strict=True):
+            if abs(a.x_mm - b.x_mm) > 1e-6 or abs(a.y_mm - b.y_mm) > 1e-6:
+                raise ModelError(
+                    f"sensor {a.id} sits at ({b.x_mm}, {b.y_mm}) mm in log {log_path} "
+                    f"but at ({a.x_mm}, {a.y_mm}) mm in the model's layout",
+                    path=model_path,
+                )
+        if abs(ml.pitch_mm - layout.pitch_mm) > 1e-9:
+            raise ModelError(
+                f"pitch {layout.pitch_mm} mm in the log, {ml.pitch_mm} mm in the model", path=model_path
+            )
+
     # -- JSON -----------------------------------------------------------------
     def to_dict(self):
         """Return the model's JSON document (``magpipe.model/1``)."""
         lay = self.layout
         sensors = {}
         for si, s in enumerate(lay.sensors):
-            comps = _world_components(s.axes)
+            comps = world_components(s.axes)
             sensors[s.id] = {AXES[j]: self.coef[si, j].tolist() for j in comps}
         doc = {
             "format": FORMAT,
@@ -293,7 +346,7 @@ class FieldModel:
                 "sensors": {
                     s.id: {
                         "origin_mm": rm.origin_mm[si].tolist(),
-                        "coef_v": {AXES[j]: rm.coef[si, j].tolist() for j in _world_components(s.axes)},
+                        "coef_v": {AXES[j]: rm.coef[si, j].tolist() for j in world_components(s.axes)},
                     }
                     for si, s in enumerate(lay.sensors)
                 },
@@ -328,7 +381,7 @@ class FieldModel:
             entry = doc["coefficients_v"].get(s.id)
             if entry is None:
                 raise FormatError(f"coefficients_v: no entry for sensor {s.id}", path=path)
-            for j in _world_components(s.axes):
+            for j in world_components(s.axes):
                 vals = entry.get(AXES[j])
                 if vals is None or len(vals) != n_t:
                     raise FormatError(f"coefficients_v.{s.id}.{AXES[j]}: expected {n_t} numbers", path=path)
@@ -381,7 +434,7 @@ def _residual_map(doc, lay, path):
         e = rd["sensors"][s.id]
         origin[si] = e["origin_mm"]
         g = np.zeros((3,) + np.shape(next(iter(e["coef_v"].values()))))
-        for j in _world_components(s.axes):
+        for j in world_components(s.axes):
             g[j] = e["coef_v"][AXES[j]]
         grids.append(g)
     if len({g.shape for g in grids}) != 1:
@@ -403,7 +456,7 @@ def _dense_form(terms, coef, harmonics):
     return head, dense
 
 
-def _world_components(axes):
+def world_components(axes):
     """World field components a sensor's axes need: x/y channels mix Fx, Fy; z needs Fz."""
     comps = set()
     for a in axes:
@@ -433,6 +486,16 @@ def _per_channel(doc, key, lay, path):
     if missing:
         raise FormatError(f"{key}: no value for channel {missing[0]}", path=path)
     return np.array([float(vals[c]) for c in lay.channels])
+
+
+def model_fingerprint(model):
+    """``model.fingerprint()``, as a function."""
+    return model.fingerprint()
+
+
+def check_model_fits_log(model, layout, log_path="<log>", model_path="<model>"):
+    """``model.check_fits(layout, ...)``, as a function."""
+    model.check_fits(layout, log_path, model_path)
 
 
 def load_model(path):

@@ -15,7 +15,17 @@ from ..errors import FormatError
 from ..layout import Layout
 from .table import TableWriter, iter_batches, open_table
 
-__all__ = ["Log", "read_log", "iter_log", "LogWriter", "write_log", "LOG_FORMAT", "REFERENCE"]
+__all__ = [
+    "Log",
+    "read_log",
+    "iter_log",
+    "log_batches",
+    "concat_logs",
+    "LogWriter",
+    "write_log",
+    "LOG_FORMAT",
+    "REFERENCE",
+]
 
 LOG_FORMAT = "magpipe.log/1"
 REFERENCE = ("x_mm", "y_mm", "theta_rad", "z_mm")
@@ -93,6 +103,16 @@ def iter_log(path, batch_rows=1 << 20):
         row0 += len(t)
 
 
+def log_batches(source, batch_rows=1 << 20):
+    """Yield :class:`Log` batches of a Log in memory (slices, none of an empty one) or of a
+    log file (:func:`iter_log`)."""
+    if isinstance(source, Log):
+        for i in range(0, len(source), batch_rows):
+            yield source.slice(slice(i, i + batch_rows))
+    else:
+        yield from iter_log(source, batch_rows)
+
+
 def _check_time(t, last_t, row0, path):
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
@@ -116,6 +136,11 @@ def read_log(path):
         pf, meta, layout, refs = _open(path)
         c = len(layout.channels)
         return Log(np.empty(0), np.empty((0, c)), layout, {r: np.empty(0) for r in refs}, meta)
+    return concat_logs(parts)
+
+
+def concat_logs(parts):
+    """One :class:`Log` of the batches ``parts`` (at least one) of one log."""
     first = parts[0]
     return Log(
         np.concatenate([p.t_s for p in parts]),
