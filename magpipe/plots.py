@@ -66,9 +66,9 @@ def write_plots(folder, runs, log=None):
     if log is None:
         _residuals(folder, runs, out)
         return out
-    _error_time(folder, runs, out)
-    _error_map(folder, runs, log, out)
-    _error_hist(folder, runs, out)
+    _save(error_time_figure(runs), folder, "error_time.png", out)
+    _save(error_map_figure(runs, log), folder, "error_map.png", out)
+    _save(error_hist_figure(runs), folder, "error_hist.png", out)
     return out
 
 
@@ -150,10 +150,6 @@ def error_time_figure(runs):
     return fig
 
 
-def _error_time(folder, runs, out):
-    _save(error_time_figure(runs), folder, "error_time.png", out)
-
-
 def error_map_figure(runs, log):
     """The error map: one panel per run, one logarithmic colour scale shared by all."""
     from matplotlib.colors import LogNorm
@@ -199,10 +195,6 @@ def error_map_figure(runs, log):
     return fig
 
 
-def _error_map(folder, runs, log, out):
-    _save(error_map_figure(runs, log), folder, "error_map.png", out)
-
-
 def error_hist_figure(runs):
     """Error histograms: one row per run (x, y), each over the run's own range; what falls
     outside that range is counted and said."""
@@ -238,10 +230,6 @@ def error_hist_figure(runs):
         "each over the bulk of its own errors (median ± 6 robust σ); samples beyond are counted"
     )
     return fig
-
-
-def _error_hist(folder, runs, out):
-    _save(error_hist_figure(runs), folder, "error_hist.png", out)
 
 
 def _residuals(folder, runs, out):

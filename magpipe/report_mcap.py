@@ -23,6 +23,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -253,6 +254,116 @@ def _topic_part(label):
     return re.sub(r"[^A-Za-z0-9_.-]", "_", str(label)) or "run"
 
 
+class _Stream(NamedTuple):
+    """One topic's messages: the samples kept and how to build each one's message."""
+
+    topic: str
+    schema: str
+    ns: np.ndarray  # (K,) int64 log times of the kept samples, ns
+    keep: np.ndarray  # (K,) their sample indices
+    build: object  # (sample index, ns) -> message dict, or None to skip the sample
+    samples: int  # before decimation
+    rate_hz: float | None  # the source's median rate
+    meta: dict  # channel metadata
+
+
+def _stream(topic, schema, t_s, build, max_rate_hz, meta=None):
+    keep = decimate(t_s, max_rate_hz)
+    dt = np.median(np.diff(t_s)) if len(t_s) > 1 else 0.0
+    rate = float(1 / dt) if dt > 0 else None
+    return _Stream(topic, schema, _ns(np.asarray(t_s)[keep]), keep, build, len(t_s), rate, meta or {})
+
+
+def _reference_streams(log, runs, max_rate_hz):
+    """The reference pose and the raw readings over the runs' span (with the raw schema)."""
+    t_lo = min(float(r.cols["t_s"][0]) for r in runs)
+    t_hi = max(float(r.cols["t_s"][-1]) for r in runs)
+    i0, i1 = np.searchsorted(log.t_s, [t_lo, t_hi], side="left")
+    sl = slice(int(i0), int(i1) + 1)
+    lt, ref = log.t_s[sl], {k: v[sl] for k, v in log.reference.items()}
+    rth = ref.get("theta_rad", np.zeros(len(lt)))
+    raw = log.readings_v[sl]
+    ch = list(log.layout.channels)
+    streams = [
+        _stream(
+            "/pose/reference",
+            "foxglove.PoseInFrame",
+            lt,
+            lambda i, ns: _pose_msg(ns, ref["x_mm"][i], ref["y_mm"][i], rth[i]),
+            max_rate_hz,
+        ),
+        _stream(
+            "/raw",
+            "magpipe.RawReadings",
+            lt,
+            lambda i, ns: {c: _f(raw[i, k]) for k, c in enumerate(ch)},
+            max_rate_hz,
+        ),
+    ]
+    return streams, _raw_schema(ch)
+
+
+def _run_streams(r, multi, max_rate_hz):
+    """A run's estimated pose, its error (with a reference) and its residuals."""
+    sfx = f"/run{r.index}-{_topic_part(r.label)}" if multi else ""
+    c = r.cols
+    rmeta = {"run": str(r.index), "label": r.label, "trajectory": str(r.path), "solver": r.solver}
+
+    def pose(i, ns):
+        if np.isfinite(c["x_mm"][i]) and np.isfinite(c["y_mm"][i]):
+            return _pose_msg(ns, c["x_mm"][i], c["y_mm"][i], c["theta_rad"][i])
+        return None
+
+    def error(i, ns, e=r.err):
+        return {
+            "err_x_um": _f(e["x"][i]),
+            "err_y_um": _f(e["y"][i]),
+            "err_theta_urad": _f(e["theta"][i]),
+            "valid": bool(c["valid"][i]),
+        }
+
+    def residual(i, ns):
+        return {
+            "residual_rms_v": _f(c["residual_rms_v"][i]),
+            "nis": _f(c["nis"][i]),
+            "iterations": int(c["iterations"][i]),
+        }
+
+    out = [_stream(f"/pose/estimate{sfx}", "foxglove.PoseInFrame", c["t_s"], pose, max_rate_hz, rmeta)]
+    if r.err is not None:
+        out.append(_stream(f"/error{sfx}", "magpipe.PoseError", c["t_s"], error, max_rate_hz, rmeta))
+    out.append(_stream(f"/residual{sfx}", "magpipe.Residual", c["t_s"], residual, max_rate_hz, rmeta))
+    return out
+
+
+def _write_messages(w, streams, ids):
+    """Every stream's messages interleaved in log-time order; returns (counts per topic, all ns)."""
+    counts = {}
+    all_ns = np.concatenate([s.ns for s in streams]) if streams else np.zeros(0, np.int64)
+    which = (
+        np.concatenate([np.full(len(s.ns), k) for k, s in enumerate(streams)])
+        if streams
+        else np.zeros(0, int)
+    )
+    pos = np.concatenate([np.arange(len(s.ns)) for s in streams]) if streams else which
+    for j in np.argsort(all_ns, kind="stable"):
+        k, p = int(which[j]), int(pos[j])
+        s = streams[k]
+        msg = s.build(int(s.keep[p]), int(s.ns[p]))
+        if msg is None:
+            continue
+        t = int(s.ns[p])
+        w.add_message(
+            channel_id=ids[k],
+            log_time=t,
+            publish_time=t,
+            sequence=p,
+            data=json.dumps(msg, separators=(",", ":")).encode(),
+        )
+        counts[s.topic] = counts.get(s.topic, 0) + 1
+    return counts, all_ns
+
+
 def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0):
     """Write the report MCAP to ``path`` (``-`` for stdout); return what went in.
 
@@ -273,85 +384,12 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
 
     from .atomic import atomic_path
 
-    streams = []  # (topic, schema name, ns (K,), message builder, ..., channel metadata)
-    schemas = {}
-
-    def add(topic, schema, t_s, build, meta=None):
-        keep = decimate(t_s, max_rate_hz)
-        dt = np.median(np.diff(t_s)) if len(t_s) > 1 else 0.0
-        streams.append(
-            (
-                topic,
-                schema,
-                _ns(np.asarray(t_s)[keep]),
-                keep,
-                build,
-                len(t_s),
-                float(1 / dt) if dt > 0 else None,
-                meta or {},
-            )
-        )
-
-    multi = len(runs) > 1
+    streams, schemas = [], {}
     if log is not None and runs:
-        t_lo = min(float(r.cols["t_s"][0]) for r in runs)
-        t_hi = max(float(r.cols["t_s"][-1]) for r in runs)
-        i0, i1 = np.searchsorted(log.t_s, [t_lo, t_hi], side="left")
-        sl = slice(int(i0), int(i1) + 1)
-        lt, ref = log.t_s[sl], {k: v[sl] for k, v in log.reference.items()}
-        rth = ref.get("theta_rad", np.zeros(len(lt)))
-        raw = log.readings_v[sl]
-        ch = list(log.layout.channels)
-        schemas["magpipe.RawReadings"] = _raw_schema(ch)
-        add(
-            "/pose/reference",
-            "foxglove.PoseInFrame",
-            lt,
-            lambda i, ns: _pose_msg(ns, ref["x_mm"][i], ref["y_mm"][i], rth[i]),
-        )
-        add("/raw", "magpipe.RawReadings", lt, lambda i, ns: {c: _f(raw[i, k]) for k, c in enumerate(ch)})
+        streams, schemas["magpipe.RawReadings"] = _reference_streams(log, runs, max_rate_hz)
     for r in runs:
-        sfx = f"/run{r.index}-{_topic_part(r.label)}" if multi else ""
-        c = r.cols
-        rmeta = {"run": str(r.index), "label": r.label, "trajectory": str(r.path), "solver": r.solver}
-        add(
-            f"/pose/estimate{sfx}",
-            "foxglove.PoseInFrame",
-            c["t_s"],
-            lambda i, ns, c=c: (
-                _pose_msg(ns, c["x_mm"][i], c["y_mm"][i], c["theta_rad"][i])
-                if np.isfinite(c["x_mm"][i]) and np.isfinite(c["y_mm"][i])
-                else None
-            ),
-            rmeta,
-        )
-        if r.err is not None:
-            add(
-                f"/error{sfx}",
-                "magpipe.PoseError",
-                c["t_s"],
-                lambda i, ns, c=c, e=r.err: {
-                    "err_x_um": _f(e["x"][i]),
-                    "err_y_um": _f(e["y"][i]),
-                    "err_theta_urad": _f(e["theta"][i]),
-                    "valid": bool(c["valid"][i]),
-                },
-                rmeta,
-            )
-        add(
-            f"/residual{sfx}",
-            "magpipe.Residual",
-            c["t_s"],
-            lambda i, ns, c=c: {
-                "residual_rms_v": _f(c["residual_rms_v"][i]),
-                "nis": _f(c["nis"][i]),
-                "iterations": int(c["iterations"][i]),
-            },
-            rmeta,
-        )
-    grid = None
-    if caltable is not None:
-        grid = _read_caltable(caltable)
+        streams += _run_streams(r, len(runs) > 1, max_rate_hz)
+    grid = None if caltable is None else _read_caltable(caltable)
     schemas.update(
         {
             "foxglove.PoseInFrame": POSE_IN_FRAME_SCHEMA,
@@ -360,9 +398,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
             "foxglove.Grid": GRID_SCHEMA,
         }
     )
-
-    counts = {}
-    decimated = any(len(s[3]) < s[5] for s in streams)
+    decimated = any(len(s.keep) < s.samples for s in streams)
     with atomic_path(path, suffix=".mcap") as tmp, open(tmp, "wb") as fh:
         w = Writer(fh, compression=CompressionType.ZSTD)
         w.start(profile="", library="magpipe")
@@ -377,30 +413,8 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 topic=topic, message_encoding="json", schema_id=sids[schema], metadata=meta or {}
             )
 
-        ids = [channel(s[0], s[1], s[7]) for s in streams]
-        # interleave every stream in log-time order
-        all_ns = np.concatenate([s[2] for s in streams]) if streams else np.zeros(0, np.int64)
-        which = (
-            np.concatenate([np.full(len(s[2]), k) for k, s in enumerate(streams)])
-            if streams
-            else np.zeros(0, int)
-        )
-        pos = np.concatenate([np.arange(len(s[2])) for s in streams]) if streams else which
-        for j in np.argsort(all_ns, kind="stable"):
-            k, p = int(which[j]), int(pos[j])
-            topic, _, ns, keep, build = streams[k][:5]
-            msg = build(int(keep[p]), int(ns[p]))
-            if msg is None:
-                continue
-            t = int(ns[p])
-            w.add_message(
-                channel_id=ids[k],
-                log_time=t,
-                publish_time=t,
-                sequence=p,
-                data=json.dumps(msg, separators=(",", ":")).encode(),
-            )
-            counts[topic] = counts.get(topic, 0) + 1
+        ids = [channel(s.topic, s.schema, s.meta) for s in streams]
+        counts, all_ns = _write_messages(w, streams, ids)
         if grid is not None:
             t = int(all_ns.min()) if all_ns.size else 0
             gid = channel("/caltable", "foxglove.Grid", {"source": str(caltable)})
@@ -412,7 +426,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 data=json.dumps(_grid_msg(t, *grid)).encode(),
             )
             counts["/caltable"] = 1
-        rates = {s[0]: s[6] for s in streams}
+        rates = {s.topic: s.rate_hz for s in streams}
         w.add_metadata(
             "magpipe",
             {
@@ -422,7 +436,7 @@ def write_report_mcap(path, runs, log=None, *, caltable=None, max_rate_hz=200.0)
                 "source_rate_hz": json.dumps(
                     {k: (None if v is None else round(v, 6)) for k, v in rates.items()}
                 ),
-                "samples": json.dumps({s[0]: s[5] for s in streams}),
+                "samples": json.dumps({s.topic: s.samples for s in streams}),
                 "messages": json.dumps(counts),
                 "note": (
                     "decimated for viewing: the first sample of each 1/max_rate_hz interval; "

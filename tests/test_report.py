@@ -376,10 +376,7 @@ def test_plots_written(data, tmp_path):
 
 
 def test_inside_maps_dof3_theta_and_bound(data, tmp_path):
-    from magpipe import report as report_mod
-    from magpipe.solvers.common import F_OUTSIDE_MAP
-
-    assert report_mod.F_OUTSIDE_MAP == F_OUTSIDE_MAP  # report reads it without importing numba
+    from magpipe.flags import F_OUTSIDE_MAP
     src = pq.ParquetFile(data / "circle3.parquet")
     tab = src.read()
     flags = tab.column("flags").to_numpy().copy()
