@@ -9,39 +9,34 @@ import importlib
 
 __version__ = "0.1.0"
 
-# One name per step; none shares its name with a submodule (importing ``magpipe.fit``
-# would otherwise replace the function ``magpipe.fit`` by the module).
-_API = {
-    "MagpipeError": "errors",
-    "InputError": "errors",
-    "FormatError": "errors",
-    "ModelError": "errors",
-    "Layout": "layout",
-    "load_layout": "layout",
-    "Log": "io.log",
-    "read_log": "io.log",
-    "write_log": "io.log",
-    "FieldModel": "field.model",
-    "load_model": "field.model",
+# The public names by the module that holds them.  One name per step, none a submodule's
+# name (importing ``magpipe.fit`` would otherwise replace the function by the module), so
+# the steps' entry points go by other names (_RENAMED: name -> (module, attribute)).
+_MODULES = {
+    "errors": ("MagpipeError", "InputError", "FormatError", "ModelError"),
+    "layout": ("Layout", "load_layout"),
+    "io.log": ("Log", "read_log", "write_log"),
+    "field.model": ("FieldModel", "load_model"),
+    "simulate": ("Imperfections",),
+    "fit": ("fit_log",),
+    "solvers.base": ("SolverSettings",),
+    "estimate": ("estimate_log",),
+    "unwrap": ("unwrap_phase",),
+    "crlb": ("crlb_std", "rms_bound"),
+    "calibrate": ("build_lut", "apply_cal"),
+    "fieldmap": ("fit_field_map",),
+    "manifest": ("read_manifest",),
+}
+_RENAMED = {
     "ingest_file": ("ingest", "ingest"),
     "simulate_log": ("simulate", "simulate"),
-    "Imperfections": "simulate",
-    "fit_log": "fit",
-    "SolverSettings": "solvers.base",
-    "estimate_log": "estimate",
     "estimate_file": ("estimate", "estimate"),
-    "unwrap_phase": "unwrap",
     "unwrap_file": ("unwrap", "unwrap"),
-    "crlb_std": "crlb",
-    "rms_bound": "crlb",
-    "build_lut": "calibrate",
-    "apply_cal": "calibrate",
-    "fit_field_map": "fieldmap",
     "make_report": ("report", "report"),
     "check_layout": ("layout_check", "layout_check"),
     "run_batch": ("batch", "batch"),
-    "read_manifest": "manifest",
 }
+_API = {name: (mod, name) for mod, names in _MODULES.items() for name in names} | _RENAMED
 
 __all__ = sorted(_API) + ["__version__"]
 
@@ -50,7 +45,7 @@ def __getattr__(name):
     where = _API.get(name)
     if where is None:
         raise AttributeError(f"module 'magpipe' has no attribute {name!r}")
-    mod, attr = where if isinstance(where, tuple) else (where, name)
+    mod, attr = where
     value = getattr(importlib.import_module(f".{mod}", __name__), attr)
     globals()[name] = value
     return value

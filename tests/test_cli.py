@@ -4,26 +4,33 @@ import json
 import subprocess
 import sys
 
+import click
 import pytest
-from click.testing import CliRunner
 
 from magpipe.cli import main
 
 
 @pytest.fixture
-def run():
-    def _run(*args):
-        return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-    return _run
+def run(cli):
+    return cli
 
 
-def test_every_command_has_help(run):
+def test_every_command_and_option_has_help(run):
     res = run("--help")
     assert res.exit_code == 0
+    assert set(main.commands) == {
+        "ingest", "simulate", "fit", "estimate", "unwrap", "calibrate", "apply-cal", "report",
+        "layout-check", "batch",
+    }  # fmt: skip
     for name, cmd in main.commands.items():
         assert cmd.help and cmd.help.strip(), name
-        assert run(name, "--help").exit_code == 0
+        assert f"\n  {name} " in res.output, name  # listed, with its help
+        r = run(name, "--help")
+        assert r.exit_code == 0 and r.output.startswith(f"Usage: main {name} "), name
+        for p in cmd.params:
+            if isinstance(p, click.Option):
+                assert p.help and p.help.strip(), f"{name} {p.opts[0]} has no help text"
+                assert p.opts[-1] in r.output, f"{name} {p.opts[-1]}"
 
 
 def test_help_is_fast_and_imports_nothing_heavy():

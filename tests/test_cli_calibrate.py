@@ -51,14 +51,6 @@ def _table(files, tmp_path, *extra):
     return out
 
 
-@pytest.mark.parametrize("cmd", ["calibrate", "apply-cal"])
-def test_help(cmd):
-    r = _run(cmd, "--help")
-    assert r.exit_code == 0
-    assert "Usage: main " + cmd in r.output or f"Usage: magpipe {cmd}" in r.output
-    assert main.commands[cmd].help.strip()
-
-
 def test_calibrate_and_apply_happy_path(files, tmp_path):
     r = _run(
         "calibrate",

@@ -319,20 +319,3 @@ def test_no_inside_maps_block_without_flagged_valid_samples(data, tmp_path):
 
 def test_layout_check_and_report_registered():
     assert {"report", "layout-check"} <= set(main.commands)
-
-
-def test_every_command_has_help_text():
-    runner = CliRunner()
-    for name, cmd in main.commands.items():
-        assert cmd.help and cmd.help.strip(), f"command {name} has no help text"
-        res = runner.invoke(main, [name, "--help"])
-        assert res.exit_code == 0 and "Usage:" in res.output, name
-
-
-def test_report_options_have_help_text():
-    import click
-
-    for name in ("report", "layout-check"):
-        for p in main.commands[name].params:
-            if isinstance(p, click.Option):
-                assert p.help, f"{name} {p.opts[0]} has no help text"

@@ -8,9 +8,9 @@ from magpipe.io.log import read_log
 from magpipe.simulate import simulate
 
 
-def test_fit_recovers_true_coefficients_within_standard_errors(raster_log):
-    res = fit_log(raster_log, "separable", (1, 5))
-    truth = FieldModel.from_dict(read_log(raster_log).meta["simulation"]["truth_model"])
+def test_fit_recovers_true_coefficients_within_standard_errors(zigzag_log):
+    res = fit_log(zigzag_log, "separable", (1, 5))
+    truth = FieldModel.from_dict(read_log(zigzag_log).meta["simulation"]["truth_model"])
     fitted = res.coef_std > 0
     z = (res.model.coef - truth.coef)[fitted] / res.coef_std[fitted]
     assert np.abs(z).max() < 4.5
@@ -18,15 +18,15 @@ def test_fit_recovers_true_coefficients_within_standard_errors(raster_log):
     np.testing.assert_allclose(res.model.offset_v, 0, atol=4.5 * res.offset_std.max())
 
 
-def test_fit_residual_matches_simulated_noise(raster_log):
-    res = fit_log(raster_log, "separable", (1, 5))
+def test_fit_residual_matches_simulated_noise(zigzag_log):
+    res = fit_log(zigzag_log, "separable", (1, 5))
     rms = np.array(list(res.model.fit_info["residual_rms_v"].values()))
     np.testing.assert_allclose(rms, 1e-3, rtol=0.10)
     assert res.condition_number < 10
 
 
-def test_auto_picks_the_true_harmonics_by_held_out_residual(raster_log):
-    res = fit_log(raster_log, "auto", "auto")
+def test_auto_picks_the_true_harmonics_by_held_out_residual(zigzag_log):
+    res = fit_log(zigzag_log, "auto", "auto")
     assert (res.model.basis, res.model.harmonics) == ("separable", (1, 5))
     by = {(c["basis"], tuple(c["harmonics"])): c for c in res.candidates}
     assert by[("separable", (1,))]["holdout_rms_v"] > 5 * by[("separable", (1, 5))]["holdout_rms_v"]
@@ -59,10 +59,10 @@ def test_fit_refuses_a_reference_shorter_than_a_pitch(tmp_path):
         fit_log(log, "separable", (1, 5))
 
 
-def test_fit_refuses_a_constant_channel(tmp_path, raster_log):
+def test_fit_refuses_a_constant_channel(tmp_path, zigzag_log):
     from magpipe.io.log import write_log
 
-    lg = read_log(raster_log)
+    lg = read_log(zigzag_log)
     lg.readings_v[:, 3] = 0.25
     bad = tmp_path / "stuck.parquet"
     write_log(bad, lg)

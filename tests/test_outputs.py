@@ -14,10 +14,8 @@ import sys
 import threading
 
 import pytest
-from click.testing import CliRunner
 
 from magpipe.atomic import sweep_stale
-from magpipe.cli import main
 from magpipe.fit import fit_log
 from magpipe.io.log import read_log
 from magpipe.simulate import simulate
@@ -36,11 +34,7 @@ def small(tmp_path_factory):
     return log, model
 
 
-def run(*args):
-    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
-
-
-def test_fifo_is_written_through(small, tmp_path):
+def test_fifo_is_written_through(small, tmp_path, cli):
     log, _ = small
     fifo = tmp_path / "out.fifo"
     os.mkfifo(fifo)
@@ -52,7 +46,7 @@ def test_fifo_is_written_through(small, tmp_path):
 
     reader = threading.Thread(target=read)
     reader.start()
-    r = run("ingest", log, "--layout", "kawato3", "-o", fifo)
+    r = cli("ingest", log, "--layout", "kawato3", "-o", fifo)
     reader.join()
     assert r.exit_code == 0, r.output
     assert stat.S_ISFIFO(os.stat(fifo).st_mode)  # still a FIFO, not replaced by a file
@@ -62,14 +56,14 @@ def test_fifo_is_written_through(small, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["copy.parquet", "out.fifo"]
 
 
-def test_char_device_stays_a_device(small, tmp_path):
+def test_char_device_stays_a_device(small, tmp_path, cli):
     log, model = small
-    r = run("estimate", log, "--model", model, "-o", os.devnull)
+    r = cli("estimate", log, "--model", model, "-o", os.devnull)
     assert r.exit_code == 0, r.output
     assert stat.S_ISCHR(os.stat(os.devnull).st_mode)
 
 
-def test_symlink_target_replaced_and_link_kept(small, tmp_path):
+def test_symlink_target_replaced_and_link_kept(small, tmp_path, cli):
     log, model = small
     (tmp_path / "real").mkdir()
     target = tmp_path / "real" / "traj.parquet"
@@ -77,7 +71,7 @@ def test_symlink_target_replaced_and_link_kept(small, tmp_path):
     os.chmod(target, 0o640)
     link = tmp_path / "traj.parquet"
     link.symlink_to(target)
-    r = run("estimate", log, "--model", model, "-o", link)
+    r = cli("estimate", log, "--model", model, "-o", link)
     assert r.exit_code == 0, r.output
     assert link.is_symlink() and os.readlink(link) == str(target)
     assert len(read_log_or_traj(target)) == 800
@@ -116,14 +110,14 @@ def _on_pty(args):
     return p.returncode, p.stderr, bytes(got)
 
 
-def test_binary_to_a_terminal_is_refused(small, tmp_path):
+def test_binary_to_a_terminal_is_refused(small, tmp_path, cli):
     log, model = small
     code, err, shown = _on_pty(["ingest", log, "--layout", "kawato3", "-o", "-"])
     assert code == 2, err
     assert err.startswith("Error: -: refusing to write binary PARQUET output to a terminal; redirect it")
     assert shown == b""
     traj = tmp_path / "t.parquet"
-    assert run("estimate", log, "--model", model, "-o", traj).exit_code == 0
+    assert cli("estimate", log, "--model", model, "-o", traj).exit_code == 0
     code, err, shown = _on_pty(["report", traj, "-o", tmp_path / "r.parquet", "--mcap", "-"])
     assert code == 2 and "binary MCAP output to a terminal" in err
     assert not (tmp_path / "r.parquet").exists()  # refused before any work
@@ -162,7 +156,7 @@ with atomic_path(sys.argv[1]) as tmp:
 """
 
 
-def test_temp_file_of_a_killed_run_is_swept(small, tmp_path):
+def test_temp_file_of_a_killed_run_is_swept(small, tmp_path, cli):
     log, _ = small
     out = tmp_path / "log.parquet"
     p = subprocess.Popen([sys.executable, "-c", _WRITER, str(out)], stdout=subprocess.PIPE, text=True)
@@ -174,20 +168,20 @@ def test_temp_file_of_a_killed_run_is_swept(small, tmp_path):
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert os.path.exists(tmp)  # SIGKILL runs no cleanup
-    r = run("ingest", log, "--layout", "kawato3", "-o", out)
+    r = cli("ingest", log, "--layout", "kawato3", "-o", out)
     assert r.exit_code == 0, r.output
     assert sorted(x.name for x in tmp_path.iterdir()) == ["log.parquet"]
 
 
-def test_unwritable_output_folder_is_found_before_any_work(small, tmp_path):
+def test_unwritable_output_folder_is_found_before_any_work(small, tmp_path, cli):
     log, model = small
     traj = tmp_path / "t.parquet"
-    assert run("estimate", log, "--model", model, "-o", traj).exit_code == 0
-    r = run(
+    assert cli("estimate", log, "--model", model, "-o", traj).exit_code == 0
+    r = cli(
         "report", traj, "-o", tmp_path / "r.parquet", "--mcap", tmp_path / "r.mcap", "--json", "nodir/s.json"
     )
     assert r.exit_code == 1
     assert r.stderr == "Error: nodir/s.json: output folder nodir does not exist\n"
     assert sorted(x.name for x in tmp_path.iterdir()) == ["t.parquet"]
-    r = run("estimate", log, "--model", model, "-o", tmp_path / "no" / "t.parquet")
+    r = cli("estimate", log, "--model", model, "-o", tmp_path / "no" / "t.parquet")
     assert r.exit_code == 1 and "output folder" in r.stderr

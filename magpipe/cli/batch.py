@@ -43,7 +43,7 @@ def _progress(rec, done, total, failed):
 )
 @click.option("--force", is_flag=True, help="Redo the runs whose outputs are up to date.")
 @gate_options(" of any run")
-def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
+def batch(manifest, outdir, **options):
     """Run a manifest's estimates and reports on dask.distributed, one summary for all.
 
     MANIFEST is a CSV with columns label, log, model and optionally solver, dof,
@@ -55,17 +55,8 @@ def batch(manifest, outdir, workers, scheduler, force, fail_above_um, metric):
     from ..errors import MagpipeError
 
     try:
-        res = run(
-            manifest,
-            outdir,
-            workers=workers,
-            scheduler=scheduler,
-            force=force,
-            fail_above_um=fail_above_um,
-            metric=metric,
-            progress=_progress,
-            note=say,
-        )
+        # the options are named as the library's parameters
+        res = run(manifest, outdir, progress=_progress, note=say, **options)
     except MagpipeError as exc:
         if getattr(exc, "result", None) is not None:
             _finish(exc.result)

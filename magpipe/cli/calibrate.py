@@ -5,7 +5,16 @@ from __future__ import annotations
 import click
 
 from .command import command
-from .options import FILE, POSITIVE, file_option, output_option, positive_or_auto, say
+from .options import (
+    FILE,
+    POSITIVE,
+    choice_option,
+    file_option,
+    output_option,
+    positive_or_auto,
+    say,
+    value_option,
+)
 
 
 def _map_step(ctx, param, value):
@@ -15,18 +24,14 @@ def _map_step(ctx, param, value):
 @command()
 @click.argument("traj", required=False, type=FILE)
 @file_option(
-    "--reference",
-    required=True,
-    help="The log (with reference columns) the trajectory was estimated from.",
+    "--reference", required=True, help="The log (with reference columns) the trajectory was estimated from."
 )
-@click.option(
+@choice_option(
     "--kind",
-    type=click.Choice(["lut", "field"]),
-    default="lut",
-    show_default=True,
-    help="lut: a 2D table of the position error; field: residual maps of the field added to --model.",
+    ["lut", "field"],
+    "lut: a 2D table of the position error; field: residual maps of the field added to --model.",
 )
-@click.option("--cell-mm", default=1.0, type=POSITIVE, show_default=True, help="lut: cell size, mm.")
+@value_option("--cell-mm", 1.0, POSITIVE, "lut: cell size, mm.")
 @click.option("--periodic", is_flag=True, help="lut: fold the positions into one pitch.")
 @click.option(
     "--min-count",
@@ -35,28 +40,19 @@ def _map_step(ctx, param, value):
     help="Fewest samples in a cell for it to count (lut: valid samples per cell, "
     "default 5; field: samples of a sensor per map cell, default 2).",
 )
-@click.option(
+@choice_option(
     "--fill",
-    type=click.Choice(["none", "nearest"]),
-    default="none",
-    show_default=True,
-    help="lut: empty cells stay outside the table (none) or take the nearest "
+    ["none", "nearest"],
+    "lut: empty cells stay outside the table (none) or take the nearest "
     "non-empty cell's value (nearest, marked filled).",
 )
-@click.option(
+@choice_option(
     "--outside",
-    type=click.Choice(["invalid", "clamp"]),
-    default="invalid",
-    show_default=True,
-    help="lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
+    ["invalid", "clamp"],
+    "lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
     "edge value); both set flag 64.",
 )
-@file_option(
-    "--model",
-    "model_path",
-    default=None,
-    help="field: the model JSON to add residual maps to.",
-)
+@file_option("--model", "model_path", default=None, help="field: the model JSON to add residual maps to.")
 @click.option(
     "--map-step-mm",
     default="auto",
@@ -123,11 +119,7 @@ def calibrate(
 
 @command("apply-cal")
 @click.argument("traj", type=FILE)
-@file_option(
-    "--caltable",
-    required=True,
-    help="Calibration table written by `calibrate --kind lut`.",
-)
+@file_option("--caltable", required=True, help="Calibration table written by `calibrate --kind lut`.")
 @click.option(
     "--outside",
     type=click.Choice(["invalid", "clamp"]),

@@ -40,6 +40,19 @@ def say(msg):
     click.echo(msg, err=True)
 
 
+def value_option(decls, default, kind, help, **kwargs):
+    """An option of one value, its default shown; ``decls`` a name or a tuple of names."""
+    decls = (decls,) if isinstance(decls, str) else decls
+    return click.option(
+        *decls, default=default, type=kind, show_default=default is not None, help=help, **kwargs
+    )
+
+
+def choice_option(decls, choices, help):
+    """An option of one of ``choices``, the first the default (shown)."""
+    return value_option(decls, choices[0], click.Choice(choices), help)
+
+
 def file_option(*decls, **kwargs):
     """An option naming a file (not a folder)."""
     return click.option(*decls, type=FILE, **kwargs)

@@ -57,20 +57,7 @@ from .options import FILE, POSITIVE, file_option, gate_options, output_option, p
     "the estimate assumed, which includes a model's residual error).",
 )
 @gate_options()
-def report(
-    trajectories,
-    reference,
-    output,
-    json_path,
-    mcap,
-    mcap_max_rate_hz,
-    caltable,
-    plots,
-    model,
-    noise_mv,
-    fail_above_um,
-    metric,
-):
+def report(trajectories, output, json_path, mcap, plots, **options):
     """Report a run's accuracy against a reference (or its consistency without one).
 
     Several trajectories are put side by side (e.g. before/after calibration).
@@ -87,20 +74,8 @@ def report(
         click.echo(res.table(), err=to_stdout)
 
     try:
-        res = run(
-            list(trajectories),
-            output,
-            reference=reference,
-            model=model,
-            json_path=json_path,
-            mcap=mcap,
-            plots=plots,
-            caltable=caltable,
-            fail_above_um=fail_above_um,
-            metric=metric,
-            mcap_max_rate_hz=mcap_max_rate_hz,
-            noise_mv=noise_mv,
-        )
+        # the other options are named as the library's parameters
+        res = run(list(trajectories), output, json_path=json_path, mcap=mcap, plots=plots, **options)
     except GateFailed as exc:
         show(exc.result)
         raise

@@ -7,140 +7,70 @@ import math
 import click
 
 from .command import command
-from .options import NONNEG, POSITIVE, SEED, Real, output_option, parse_harmonics, say
+from .options import (
+    NONNEG,
+    POSITIVE,
+    SEED,
+    Real,
+    choice_option,
+    output_option,
+    parse_harmonics,
+    say,
+    value_option,
+)
+
+DEG = Real(0, 90)  # an angle error, deg
+SHARE = Real(0, 1, max_open=True)  # a relative error
 
 
 @command()
-@click.option("--layout", default="kawato3", show_default=True, help="Layout JSON or built-in name.")
-@click.option(
+@value_option("--layout", "kawato3", None, "Layout JSON or built-in name.")
+@value_option(
     "--trajectory",
-    default="zigzag",
-    show_default=True,
-    help="zigzag, steps, circle, fast, sweeps, rotation, raster, standstill, or a CSV/Parquet "
+    "zigzag",
+    None,
+    "zigzag, steps, circle, fast, sweeps, rotation, raster, standstill, or a CSV/Parquet "
     "of t_s, x_mm, y_mm[, theta_rad].",
 )
-@click.option("--rate", "rate_hz", default=800.0, type=POSITIVE, show_default=True, help="Sampling rate, Hz.")
-@click.option("--duration", "duration_s", default=10.0, type=POSITIVE, show_default=True, help="Length, s.")
-@click.option("--seed", default=1, type=SEED, show_default=True, help="Seed of the run's noise.")
-@click.option(
-    "--sensor-seed",
-    default=0,
-    type=SEED,
-    show_default=True,
-    help="Seed of the sensors' imperfections (the same platen across runs).",
+@value_option(("--rate", "rate_hz"), 800.0, POSITIVE, "Sampling rate, Hz.")
+@value_option(("--duration", "duration_s"), 10.0, POSITIVE, "Length, s.")
+@value_option("--seed", 1, SEED, "Seed of the run's noise.")
+@value_option("--sensor-seed", 0, SEED, "Seed of the sensors' imperfections (the same platen across runs).")
+@choice_option(
+    ("--field", "field_kind"), ["fourier", "halbach"], "Fourier model or physical Halbach matrix (magpylib)."
 )
-@click.option(
-    "--field",
-    "field_kind",
-    type=click.Choice(["fourier", "halbach"]),
-    default="fourier",
-    show_default=True,
-    help="Fourier model or physical Halbach matrix (magpylib).",
-)
-@click.option(
-    "--basis",
-    type=click.Choice(["separable", "full"]),
-    default="separable",
-    show_default=True,
-    help="Fourier field: basis.",
-)
-@click.option("--harmonics", default="1,5", show_default=True, help="Fourier field: harmonics.")
-@click.option(
-    "--amplitude-v",
-    default=0.4,
-    type=POSITIVE,
-    show_default=True,
-    help="Fourier field: fundamental amplitude, V.",
-)
-@click.option("--noise-mv", default=1.0, type=NONNEG, show_default=True, help="White reading noise, mV rms.")
-@click.option(
-    "--offset-mv", default=0.0, type=NONNEG, show_default=True, help="Channel offsets, mV (1 sigma)."
-)
-@click.option(
-    "--gain-error",
-    default=0.0,
-    type=Real(0, 1, max_open=True),
-    show_default=True,
-    help="Relative gain errors (1 sigma).",
-)
-@click.option(
-    "--misalign-deg",
-    default=0.0,
-    type=Real(0, 90),
-    show_default=True,
-    help="Sensor axis misalignment, deg (1 sigma).",
-)
-@click.option(
-    "--sensor-pos-error-mm",
-    default=0.0,
-    type=NONNEG,
-    show_default=True,
-    help="Sensor position errors on the platen, mm (1 sigma).",
-)
-@click.option(
-    "--axis-error-deg",
-    default=0.0,
-    type=Real(0, 90),
-    show_default=True,
-    help="Each channel's own in-plane axis error, deg.",
-)
-@click.option(
-    "--tilt-deg",
-    default=0.0,
-    type=Real(0, 90),
-    show_default=True,
-    help="Each channel's out-of-plane axis tilt, deg.",
-)
+@choice_option("--basis", ["separable", "full"], "Fourier field: basis.")
+@value_option("--harmonics", "1,5", None, "Fourier field: harmonics.")
+@value_option("--amplitude-v", 0.4, POSITIVE, "Fourier field: fundamental amplitude, V.")
+@value_option("--noise-mv", 1.0, NONNEG, "White reading noise, mV rms.")
+@value_option("--offset-mv", 0.0, NONNEG, "Channel offsets, mV (1 sigma).")
+@value_option("--gain-error", 0.0, SHARE, "Relative gain errors (1 sigma).")
+@value_option("--misalign-deg", 0.0, DEG, "Sensor axis misalignment, deg (1 sigma).")
+@value_option("--sensor-pos-error-mm", 0.0, NONNEG, "Sensor position errors on the platen, mm (1 sigma).")
+@value_option("--axis-error-deg", 0.0, DEG, "Each channel's own in-plane axis error, deg.")
+@value_option("--tilt-deg", 0.0, DEG, "Each channel's out-of-plane axis tilt, deg.")
 @click.option(
     "--uniform-errors",
     is_flag=True,
     help="Sensor errors are tolerances: drawn uniformly within +-value, not as 1-sigma normals.",
 )
-@click.option(
-    "--pitches",
-    default=12,
-    type=click.IntRange(1, 1000),
-    show_default=True,
-    help="Halbach: array size in pitches.",
-)
-@click.option(
+@value_option("--pitches", 12, click.IntRange(1, 1000), "Halbach: array size in pitches.")
+@choice_option(
     "--pattern",
-    type=click.Choice(["superposed", "crossed"]),
-    default="superposed",
-    show_default=True,
-    help="Halbach: Kawato-Kim's superposed matrix or Trumper's crossed (product) matrix.",
+    ["superposed", "crossed"],
+    "Halbach: Kawato-Kim's superposed matrix or Trumper's crossed (product) matrix.",
 )
-@click.option(
+@value_option(
     "--gap-mm",
-    default=None,
-    type=POSITIVE,
-    help="Air gap, mm (Fourier: the truth moved there by the Laplace decay; Halbach: the "
+    None,
+    POSITIVE,
+    "Air gap, mm (Fourier: the truth moved there by the Laplace decay; Halbach: the "
     "array's gap); adds a z_mm column. Default: the layout's.",
 )
-@click.option(
-    "--remanence-spread",
-    default=0.0,
-    type=Real(0, 1, max_open=True),
-    show_default=True,
-    help="Halbach: per-magnet remanence spread (0.01 = 1%).",
-)
-@click.option(
-    "--direction-error-deg",
-    default=0.0,
-    type=Real(0, 90),
-    show_default=True,
-    help="Halbach: magnetization direction error, deg.",
-)
-@click.option(
-    "--magnet-pos-error-mm",
-    default=0.0,
-    type=NONNEG,
-    show_default=True,
-    help="Halbach: magnet position error, mm.",
-)
-@click.option(
-    "--magnet-seed", default=0, type=SEED, show_default=True, help="Halbach: seed of the fabrication errors."
-)
+@value_option("--remanence-spread", 0.0, SHARE, "Halbach: per-magnet remanence spread (0.01 = 1%).")
+@value_option("--direction-error-deg", 0.0, DEG, "Halbach: magnetization direction error, deg.")
+@value_option("--magnet-pos-error-mm", 0.0, NONNEG, "Halbach: magnet position error, mm.")
+@value_option("--magnet-seed", 0, SEED, "Halbach: seed of the fabrication errors.")
 @output_option("Log Parquet to write.")
 def simulate(
     layout,

@@ -28,7 +28,7 @@ from .options import FILE, FINITE, POSITIVE, Real, file_option, output_option, s
     "every (p/2, p/2)); default the file's own, else every pitch.",
 )
 @output_option("Parquet to write.")
-def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, model_path, output):
+def unwrap(traj, model_path, output, **options):
     """Count whole pitches crossed in a trajectory of within-pitch phases or positions."""
     from ..atomic import check_outputs
     from ..unwrap import unwrap as run
@@ -39,13 +39,5 @@ def unwrap(traj, pitch_mm, zero_x_mm, zero_y_mm, ambiguous_rad, model_path, outp
         from ..field.model import load_model
 
         lattice = load_model(model_path).lattice().basis_mm
-    res = run(
-        traj,
-        output,
-        pitch_mm=pitch_mm,
-        zero_x_mm=zero_x_mm,
-        zero_y_mm=zero_y_mm,
-        ambiguous_rad=ambiguous_rad,
-        lattice_mm=lattice,
-    )
+    res = run(traj, output, lattice_mm=lattice, **options)  # options named as the library's parameters
     say(res.summary())
