@@ -129,6 +129,11 @@ class FieldCalResult:
                 f"{90 - np.rad2deg(p['axis_angle']):.3f} deg, tilts {np.rad2deg(p['tilt_x']):.3f} / "
                 f"{np.rad2deg(p['tilt_y']):.3f} deg, offsets {1e3 * p['offset_x']:.2f} / "
                 f"{1e3 * p['offset_y']:.2f} mV"
+                + (
+                    f", position error {1e3 * p['position_x']:.1f} / {1e3 * p['position_y']:.1f} um"
+                    if "position_x" in p
+                    else ""
+                )
             )
         for sid, e in inf.get("identifiability", {}).items():
             if "advice" in e:
@@ -291,6 +296,18 @@ def _poses(lg, path):
         )
     poses = lg.ref_pose()
     return poses, np.all(np.isfinite(poses), axis=1)
+
+
+def _pose_batches(source, path):
+    """(poses (n, 3), readings (n, C), held (n,) bool) of each batch's rows with a finite
+    reference pose; ``held``: the rows held out (every :data:`_HOLDOUT`-th of the log)."""
+    row0 = 0
+    for lg in _batches(source):
+        poses, ok = _poses(lg, path)
+        idx = np.arange(row0, row0 + len(lg))
+        row0 += len(lg)
+        if ok.any():
+            yield poses[ok], lg.readings_v[ok], idx[ok] % _HOLDOUT == 2
 
 
 def _penalty(gx, gy, n_comp):
@@ -550,7 +567,7 @@ def fit_field_map(
     path=None,
     model_path=None,
     fit_gain=True,
-    fit_position=False,
+    fit_position=True,
 ):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
@@ -575,6 +592,10 @@ def fit_field_map(
         reads ``off + g (R(theta) (F + M))``; with ``a = reading - off`` the residual is
         ``M + eps a`` (x channel) and ``M - eps a`` (y), linear in (M, eps), so eps is one
         more unknown per sensor, unpenalized; ``g_x = 1 / (1 - eps)``, ``g_y = 1 / (1 + eps)``
+    fit_position : bool, fit each two-axis sensor's position error on the platen with its
+        other parameters (where the run turns): a position error moves the sensor's world point
+        by ``theta x error``, which the tilts would otherwise take in part (both read as theta
+        times the vertical field on the fundamental; the harmonics tell them apart)
 
     The maps end in a band of :func:`taper_knots` knots where they fall smoothly to zero
     (the plain model beyond): a pose leaving the maps moves its estimate smoothly, never
@@ -763,17 +784,9 @@ def _fit_at(
     before_n = np.zeros(len(lay.channels), dtype=np.int64)
     outside = np.zeros(n_s, dtype=np.int64)
     used = np.zeros(n_s, dtype=np.int64)
-    row0 = 0
-    for lg in _batches(source):
-        poses, ok = _poses(lg, path)
-        idx = np.arange(row0, row0 + len(lg))
-        row0 += len(lg)
-        poses, idx, readings = poses[ok], idx[ok], lg.readings_v[ok]
-        if not len(poses):
-            continue
+    for poses, readings, held in _pose_batches(source, path):
         pred, _ = base.predict(poses[:, 0], poses[:, 1], poses[:, 2])
         resid = readings - pred
-        held = idx % _HOLDOUT == 2
         signal = readings - base.offset_v  # the gain column's regressor: what the gain scales
         col = 0
         for si, s in enumerate(sensors):
@@ -939,7 +952,8 @@ def _fit_at(
     return FieldCalResult(new, info)
 
 
-PHYS_ITER = 3  # Gauss-Newton passes of the sensor model with the maps
+PHYS_ITER = 8  # Gauss-Newton passes of the sensor model with the maps, at most
+PHYS_GAIN = 0.999  # a pass must cut the held-out residual by 0.1 % for another to follow
 _PARAMS = ("offset_x", "offset_y", "gain_ratio", "axis_angle", "tilt_x", "tilt_y", "position_x", "position_y")
 
 
@@ -1027,12 +1041,72 @@ def _solve_blocks(nes_s, wts, pen, smooth, folds, n_map, free):
     amp = a[:n_map][:, idx].toarray()
     lu = splu(amm, permc_spec="COLAMD")
     x = lu.solve(np.column_stack([b[:n_map], amp]))
-    schur = a[idx][:, idx].toarray() - amp.T @ x[:, 1:]
-    p = np.linalg.lstsq(schur, b[idx] - amp.T @ x[:, 0], rcond=1e-12)[0]
+    p = np.zeros(0)
+    if len(idx):
+        schur = a[idx][:, idx].toarray() - amp.T @ x[:, 1:]
+        p = np.linalg.lstsq(schur, b[idx] - amp.T @ x[:, 0], rcond=1e-12)[0]
     out = np.zeros(n_map + len(free))
     out[:n_map] = x[:, 0] - x[:, 1:] @ p
     out[idx] = p
     return out
+
+
+def _accumulate(source, base, step, origin, shape, coef, models, cz, which, path, fit_position):
+    """Normal equations (two per sensor in ``which``) of the readings, linearized at the
+    sensors' current parameters ``models`` and maps ``coef``: the maps' coefficients (whole)
+    and the parameters' steps."""
+    sensors = base.layout.sensors
+    ch0 = np.cumsum([0] + [len(s.axes) for s in sensors])
+    rm = ResidualMap(step, origin, coef, {})
+    hstep = 1e-3
+    nes = {si: [_Normal(), _Normal()] for si in which}
+    for poses, readings, held in _pose_batches(source, path):
+        c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        for si in which:
+            sm, sen = models[si], sensors[si]
+            q = sensor_world_xy(poses, sen.x_mm + sm.p[6], sen.y_mm + sm.p[7])
+            *_, inside = _cells(q[:, 0], q[:, 1], origin[si], step, shape)
+            w = _world(base, si, cz[si], q[:, 0], q[:, 1], rm)
+            wf = _world(base, si, cz[si], q[:, 0], q[:, 1], None)
+            # the position's column from the plain field's gradient: a map fitted at a low
+            # smoothing is rough between the passes, and its gradient would feed that
+            # roughness back into the position and the maps (A_x held out 19 mV on the
+            # crossed +-5 deg zigzag); the maps are ~1 % of the field, and a last pass
+            # refits them at the final position
+            dwx = (
+                _world(base, si, cz[si], q[:, 0] + hstep, q[:, 1], None)
+                - _world(base, si, cz[si], q[:, 0] - hstep, q[:, 1], None)
+            ) / (2 * hstep)
+            dwy = (
+                _world(base, si, cz[si], q[:, 0], q[:, 1] + hstep, None)
+                - _world(base, si, cz[si], q[:, 0], q[:, 1] - hstep, None)
+            ) / (2 * hstep)
+            b, bf, bdx, bdy = (_body(v, c, s_) for v in (w, wf, dwx, dwy))
+            for ai, axis in enumerate(sen.axes[:2]):
+                o, g, delta, tau, sgn = sm.channel(ai)
+                u, ud, ut = _axis_derivs(axis, delta, tau)
+                gu = g * u
+                hb = b @ gu
+                y = readings[:, ch0[si] + ai] - o - bf @ gu
+                extra = np.zeros((len(y), len(_PARAMS)))
+                extra[:, ai] = 1.0
+                extra[:, 2] = sgn * 0.5 * hb
+                extra[:, 3] = sgn * 0.5 * g * (b @ ud)
+                extra[:, 4 + ai] = g * (b @ ut)
+                if fit_position:
+                    dhx, dhy = bdx @ gu, bdy @ gu
+                    extra[:, 6] = dhx * c + dhy * s_
+                    extra[:, 7] = -dhx * s_ + dhy * c
+                fx = gu[0] * c - gu[1] * s_
+                fy = gu[0] * s_ + gu[1] * c
+                for fold in (0, 1):
+                    sel = inside & np.isfinite(y) & (held == bool(fold))
+                    if sel.any():
+                        a = _design_w(
+                            q[sel, 0], q[sel, 1], origin[si], step, shape, [fx[sel], fy[sel]], extra[sel]
+                        )
+                        nes[si][ai].add(a, y[sel], fold)
+    return nes
 
 
 def _physical(
@@ -1051,7 +1125,11 @@ def _physical(
 ):
     """Gauss-Newton of each two-axis sensor's physical model (``phys``: sensor indices)
     together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
-    the last pass, the last pass's solutions on the training rows)."""
+    the last pass, the last pass's solutions (training rows, all rows), the passes' parameters).
+
+    A sensor stops at the pass after which its held-out residual no longer falls (by
+    :data:`PHYS_GAIN`) and keeps the parameters before it; a last pass refits the maps alone
+    at the final parameters."""
     from .field.sensor_axes import laplace_z
 
     lay = base.layout
@@ -1062,75 +1140,43 @@ def _physical(
     models = {si: _SensorModel(base.offset_v[ch0[si] : ch0[si] + 2]) for si in phys}
     coef = coef0.copy()
     n_map = shape[0] * shape[1] * 2
-    hstep = 1e-3
+    pen = _penalty(shape[0], shape[1], 2)
+    fitted = np.arange(len(_PARAMS)) < (8 if fit_position else 6)
     history = []
-    for it in range(PHYS_ITER):
-        rm = ResidualMap(step, origin, coef, {})
-        nes = {si: [_Normal(), _Normal()] for si in phys}
-        row0 = 0
-        for lg in _batches(source):
-            poses, ok = _poses(lg, path)
-            idx = np.arange(row0, row0 + len(lg))
-            row0 += len(lg)
-            poses, idx, readings = poses[ok], idx[ok], lg.readings_v[ok]
-            if not len(poses):
-                continue
-            held = idx % _HOLDOUT == 2
-            c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-            for si in phys:
-                sm, sen = models[si], sensors[si]
-                q = sensor_world_xy(poses, sen.x_mm + sm.p[6], sen.y_mm + sm.p[7])
-                *_, inside = _cells(q[:, 0], q[:, 1], origin[si], step, shape)
-                w = _world(base, si, cz[si], q[:, 0], q[:, 1], rm)
-                wf = _world(base, si, cz[si], q[:, 0], q[:, 1], None)
-                dwx = (
-                    _world(base, si, cz[si], q[:, 0] + hstep, q[:, 1], rm)
-                    - _world(base, si, cz[si], q[:, 0] - hstep, q[:, 1], rm)
-                ) / (2 * hstep)
-                dwy = (
-                    _world(base, si, cz[si], q[:, 0], q[:, 1] + hstep, rm)
-                    - _world(base, si, cz[si], q[:, 0], q[:, 1] - hstep, rm)
-                ) / (2 * hstep)
+    best, done = {}, set()  # best: sensor -> the held-out score its last step predicted
 
-                b, bf, bdx, bdy = (_body(v, c, s_) for v in (w, wf, dwx, dwy))
-                for ai, axis in enumerate(sen.axes[:2]):
-                    o, g, delta, tau, sgn = sm.channel(ai)
-                    u, ud, ut = _axis_derivs(axis, delta, tau)
-                    gu = g * u
-                    hb = b @ gu
-                    y = readings[:, ch0[si] + ai] - o - bf @ gu
-                    dhx, dhy = bdx @ gu, bdy @ gu
-                    extra = np.zeros((len(y), len(_PARAMS)))
-                    extra[:, ai] = 1.0
-                    extra[:, 2] = sgn * 0.5 * hb
-                    extra[:, 3] = sgn * 0.5 * g * (b @ ud)
-                    extra[:, 4 + ai] = g * (b @ ut)
-                    if fit_position:
-                        extra[:, 6] = dhx * c + dhy * s_
-                        extra[:, 7] = -dhx * s_ + dhy * c
-                    fx = gu[0] * c - gu[1] * s_
-                    fy = gu[0] * s_ + gu[1] * c
-                    for fold in (0, 1):
-                        sel = inside & np.isfinite(y) & (held == bool(fold))
-                        if sel.any():
-                            a = _design_w(
-                                q[sel, 0], q[sel, 1], origin[si], step, shape, [fx[sel], fy[sel]], extra[sel]
-                            )
-                            nes[si][ai].add(a, y[sel], fold)
-        sols = {}
-        for si in phys:
-            free = np.arange(len(_PARAMS)) < (8 if fit_position else 6)
-            pen = _penalty(shape[0], shape[1], 2)
+    def solve(nes_s, si, folds, free):
+        wts = weights[ch0[si] : ch0[si] + 2]
+        return _solve_blocks(nes_s, wts, pen, smooth[sensors[si].id], folds, n_map, free)
+
+    for _ in range(PHYS_ITER):
+        todo = [si for si in phys if si not in done]
+        if not todo:
+            break
+        nes = _accumulate(source, base, step, origin, shape, coef, models, cz, todo, path, fit_position)
+        for si in todo:
+            # the held-out residual of this pass's step (a solve on the training rows)
+            c_tr = solve(nes[si], si, (0,), fitted)
             wts = weights[ch0[si] : ch0[si] + 2]
-            lam = smooth[sensors[si].id]
-            last = it == PHYS_ITER - 1  # the held-out residual: a solve on the training rows
-            c_tr = _solve_blocks(nes[si], wts, pen, lam, (0,), n_map, free) if last else None
-            sol = _solve_blocks(nes[si], wts, pen, lam, (0, 1), n_map, free)
-            sols[si] = (c_tr, sol)
+            score = sum(ne.ss(c_tr, (1,)) * w for ne, w in zip(nes[si], wts, strict=True))
+            if si in best and score >= PHYS_GAIN * best[si]:
+                done.add(si)  # this step would not help: stay where the last one led
+                continue
+            best[si] = score
+            sol = solve(nes[si], si, (0, 1), fitted)
             grid = sol[:n_map].reshape(shape[0], shape[1], 2)
             coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
             models[si].p = models[si].p + sol[n_map:]
         history.append({sensors[si].id: models[si].p.tolist() for si in phys})
+    # the maps alone at the final parameters (a step's maps were fitted before its move)
+    nes = _accumulate(source, base, step, origin, shape, coef, models, cz, phys, path, fit_position)
+    sols = {}
+    none = np.zeros(len(_PARAMS), bool)
+    for si in phys:
+        c_tr, sol = solve(nes[si], si, (0,), none), solve(nes[si], si, (0, 1), none)
+        sols[si] = (c_tr, sol)
+        grid = sol[:n_map].reshape(shape[0], shape[1], 2)
+        coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
     return coef, models, nes, sols, history
 
 

@@ -154,7 +154,13 @@ def test_map_is_not_extrapolated(runs):
     """Beyond its mapped area a sensor gets the plain Fourier field (and the outside flag)."""
     base, mapped = runs["model"], runs["mapped"].model
     # the fitted head (gains, axes, offsets) holds everywhere
-    base = replace(base, gain=mapped.gain, axis_rad=mapped.axis_rad, offset_v=mapped.offset_v)
+    base = replace(
+        base,
+        gain=mapped.gain,
+        axis_rad=mapped.axis_rad,
+        offset_v=mapped.offset_v,
+        sensor_offset_mm=mapped.sensor_offset_mm,
+    )
     far = np.array([[400.0, -300.0, 0.0], [50.0, 50.0, 0.0]])
     h0, _ = base.predict(*far.T)
     h1, _ = mapped.predict(*far.T)
