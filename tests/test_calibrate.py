@@ -7,14 +7,8 @@ import pandas as pd
 import pytest
 
 import magpipe.calibrate as cal_mod
-from magpipe.calibrate import (
-    F_OUTSIDE_TABLE,
-    CalTable,
-    apply_cal,
-    build_lut,
-    calibrate,
-    load_caltable,
-)
+from magpipe.calibrate import apply_cal, build_lut, calibrate
+from magpipe.caltable import F_OUTSIDE_TABLE, CalTable, load_caltable
 from magpipe.crlb import crlb_std, rms_bound
 from magpipe.errors import FormatError, InputError, ModelError
 from magpipe.estimate import estimate, estimate_log
