@@ -12,8 +12,9 @@ from magpipe.crlb import crlb_std, rms_bound
 from magpipe.errors import InputError, ModelError
 from magpipe.estimate import estimate_log
 from magpipe.field.basis import sensor_world_xy
+from magpipe.field.bspline import bspline3_weights, residual_field_v
 from magpipe.field.model import FieldModel, ResidualMap, load_model, model_fingerprint
-from magpipe.fieldmap import bspline3_weights, calibrate_field, fit_field_map, residual_field_v
+from magpipe.fieldmap import calibrate_field, fit_field_map
 from magpipe.fit import fit_log
 from magpipe.io.log import Log, read_log
 from magpipe.layout import load_layout

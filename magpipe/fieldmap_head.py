@@ -1,0 +1,215 @@
+"""The head's physical model fitted with the field maps: per two-axis sensor its offsets, x/y
+gain ratio, the angle between its axes, both tilts out of plane and its position error.
+
+Each channel reads ``offset + g u . R(theta)^T (F + M)(p)``: ``u`` its sensing axis (an
+in-plane angle and a tilt, :mod:`magpipe.field.sensor_axes`), ``F`` the plain model (its
+vertical component from Laplace's equation), ``M`` the sensor's maps of the world field,
+``p`` the sensor's world point (the layout's position plus the position error, turned with
+the platen).  Where the run turns, Gauss-Newton passes (:func:`fit_sensor_model`) linearize
+the parameters and solve them with the maps in one sparse least squares
+(:func:`magpipe.fieldmap_lsq.solve_maps_and_params`); a sensor stops where the next step
+would no longer cut its held-out residual, and a last pass refits the maps alone at the
+final parameters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .field.basis import sensor_world_xy
+from .field.bspline import grid_cells, residual_field_v
+from .field.model import ResidualMap
+from .fieldmap_lsq import (
+    NormalEquations,
+    curvature_penalty,
+    design_rows_weighted,
+    pose_batches,
+    solve_maps_and_params,
+)
+
+__all__ = ["PHYS_ITER", "PHYS_GAIN", "SENSOR_PARAMS", "SensorModel", "fit_sensor_model"]
+
+
+PHYS_ITER = 8  # Gauss-Newton passes of the sensor model with the maps, at most
+PHYS_GAIN = 0.999  # a pass must cut the held-out residual by 0.1 % for another to follow
+SENSOR_PARAMS = (
+    "offset_x",
+    "offset_y",
+    "gain_ratio",
+    "axis_angle",
+    "tilt_x",
+    "tilt_y",
+    "position_x",
+    "position_y",
+)
+
+
+def _axis_derivs(axis, delta, tau):
+    """u, du/d(delta), du/d(tau) (3,) of an in-plane axis (see magpipe.field.sensor_axes)."""
+    phi = (0.0 if axis == "x" else np.pi / 2) + delta
+    ct, st, cp, sp_ = np.cos(tau), np.sin(tau), np.cos(phi), np.sin(phi)
+    return (
+        np.array([ct * cp, ct * sp_, st]),
+        np.array([-ct * sp_, ct * cp, 0.0]),
+        np.array([-st * cp, -st * sp_, ct]),
+    )
+
+
+def _body(v, c, s):
+    """World vectors (n, 3) in the platen frame at headings with cos c, sin s (n,)."""
+    return np.column_stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]])
+
+
+class SensorModel:
+    """The physical parameters of one two-axis sensor (channels x then y): offsets, the
+    gain ratio rho (ln g_x = rho / 2, ln g_y = -rho / 2), the axes' angle nu (delta_x = nu / 2,
+    delta_y = -nu / 2), tilts and the position error (body frame, mm)."""
+
+    def __init__(self, offsets):
+        self.p = np.zeros(len(SENSOR_PARAMS))
+        self.p[0:2] = offsets
+
+    def channel(self, ai):
+        sgn = 1.0 if ai == 0 else -1.0
+        g = np.exp(sgn * self.p[2] / 2)
+        return self.p[ai], g, sgn * self.p[3] / 2, self.p[4 + ai], sgn
+
+
+def _world(base, si, cz, qx, qy, rm):
+    """World field (n, 3) of the base model (z by Laplace) plus the current map at world points."""
+    from .field.basis import basis_matrix
+
+    phi = basis_matrix(base.terms, 2 * np.pi / base.pitch_mm, qx, qy)
+    f = np.column_stack([phi @ base.coef[si, 0], phi @ base.coef[si, 1], phi @ cz])
+    if rm is not None:
+        f[:, :2] += residual_field_v(rm, si, qx, qy)[0][:, :2]
+    return f
+
+
+def _accumulate(source, base, step, origin, shape, coef, models, cz, which, path, fit_position):
+    """Normal equations (two per sensor in ``which``) of the readings, linearized at the
+    sensors' current parameters ``models`` and maps ``coef``: the maps' coefficients (whole)
+    and the parameters' steps."""
+    sensors = base.layout.sensors
+    ch0 = np.cumsum([0] + [len(s.axes) for s in sensors])
+    rm = ResidualMap(step, origin, coef, {})
+    hstep = 1e-3
+    nes = {si: [NormalEquations(), NormalEquations()] for si in which}
+    for poses, readings, held in pose_batches(source, path):
+        c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+        for si in which:
+            sm, sen = models[si], sensors[si]
+            q = sensor_world_xy(poses, sen.x_mm + sm.p[6], sen.y_mm + sm.p[7])
+            *_, inside = grid_cells(q[:, 0], q[:, 1], origin[si], step, shape)
+            w = _world(base, si, cz[si], q[:, 0], q[:, 1], rm)
+            wf = _world(base, si, cz[si], q[:, 0], q[:, 1], None)
+            # the position's column from the plain field's gradient: a map fitted at a low
+            # smoothing is rough between the passes, and its gradient would feed that
+            # roughness back into the position and the maps (A_x held out 19 mV on the
+            # crossed +-5 deg zigzag); the maps are ~1 % of the field, and a last pass
+            # refits them at the final position
+            dwx = (
+                _world(base, si, cz[si], q[:, 0] + hstep, q[:, 1], None)
+                - _world(base, si, cz[si], q[:, 0] - hstep, q[:, 1], None)
+            ) / (2 * hstep)
+            dwy = (
+                _world(base, si, cz[si], q[:, 0], q[:, 1] + hstep, None)
+                - _world(base, si, cz[si], q[:, 0], q[:, 1] - hstep, None)
+            ) / (2 * hstep)
+            b, bf, bdx, bdy = (_body(v, c, s_) for v in (w, wf, dwx, dwy))
+            for ai, axis in enumerate(sen.axes[:2]):
+                o, g, delta, tau, sgn = sm.channel(ai)
+                u, ud, ut = _axis_derivs(axis, delta, tau)
+                gu = g * u
+                hb = b @ gu
+                y = readings[:, ch0[si] + ai] - o - bf @ gu
+                extra = np.zeros((len(y), len(SENSOR_PARAMS)))
+                extra[:, ai] = 1.0
+                extra[:, 2] = sgn * 0.5 * hb
+                extra[:, 3] = sgn * 0.5 * g * (b @ ud)
+                extra[:, 4 + ai] = g * (b @ ut)
+                if fit_position:
+                    dhx, dhy = bdx @ gu, bdy @ gu
+                    extra[:, 6] = dhx * c + dhy * s_
+                    extra[:, 7] = -dhx * s_ + dhy * c
+                fx = gu[0] * c - gu[1] * s_
+                fy = gu[0] * s_ + gu[1] * c
+                for fold in (0, 1):
+                    sel = inside & np.isfinite(y) & (held == bool(fold))
+                    if sel.any():
+                        a = design_rows_weighted(
+                            q[sel, 0], q[sel, 1], origin[si], step, shape, [fx[sel], fy[sel]], extra[sel]
+                        )
+                        nes[si][ai].add(a, y[sel], fold)
+    return nes
+
+
+def fit_sensor_model(
+    source,
+    base,
+    step,
+    origin,
+    shape,
+    coef0,
+    smooth,
+    weights,
+    phys,
+    path,
+    auto_smooth=True,
+    fit_position=False,
+):
+    """Gauss-Newton of each two-axis sensor's physical model (``phys``: sensor indices)
+    together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
+    the last pass, the last pass's solutions (training rows, all rows), the passes' parameters).
+
+    A sensor stops at the pass after which its held-out residual no longer falls (by
+    :data:`PHYS_GAIN`) and keeps the parameters before it; a last pass refits the maps alone
+    at the final parameters."""
+    from .field.sensor_axes import laplace_z
+
+    lay = base.layout
+    sensors = lay.sensors
+    k = 2 * np.pi / base.pitch_mm
+    ch0 = np.cumsum([0] + [len(s.axes) for s in sensors])
+    cz = {si: laplace_z(base.terms, base.coef[si, 0], base.coef[si, 1], k) for si in phys}
+    models = {si: SensorModel(base.offset_v[ch0[si] : ch0[si] + 2]) for si in phys}
+    coef = coef0.copy()
+    n_map = shape[0] * shape[1] * 2
+    pen = curvature_penalty(shape[0], shape[1], 2)
+    fitted = np.arange(len(SENSOR_PARAMS)) < (8 if fit_position else 6)
+    history = []
+    best, done = {}, set()  # best: sensor -> the held-out score its last step predicted
+
+    def solve(nes_s, si, folds, free):
+        wts = weights[ch0[si] : ch0[si] + 2]
+        return solve_maps_and_params(nes_s, wts, pen, smooth[sensors[si].id], folds, n_map, free)
+
+    for _ in range(PHYS_ITER):
+        todo = [si for si in phys if si not in done]
+        if not todo:
+            break
+        nes = _accumulate(source, base, step, origin, shape, coef, models, cz, todo, path, fit_position)
+        for si in todo:
+            # the held-out residual of this pass's step (a solve on the training rows)
+            c_tr = solve(nes[si], si, (0,), fitted)
+            wts = weights[ch0[si] : ch0[si] + 2]
+            score = sum(ne.ss(c_tr, (1,)) * w for ne, w in zip(nes[si], wts, strict=True))
+            if si in best and score >= PHYS_GAIN * best[si]:
+                done.add(si)  # this step would not help: stay where the last one led
+                continue
+            best[si] = score
+            sol = solve(nes[si], si, (0, 1), fitted)
+            grid = sol[:n_map].reshape(shape[0], shape[1], 2)
+            coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
+            models[si].p = models[si].p + sol[n_map:]
+        history.append({sensors[si].id: models[si].p.tolist() for si in phys})
+    # the maps alone at the final parameters (a step's maps were fitted before its move)
+    nes = _accumulate(source, base, step, origin, shape, coef, models, cz, phys, path, fit_position)
+    sols = {}
+    none = np.zeros(len(SENSOR_PARAMS), bool)
+    for si in phys:
+        c_tr, sol = solve(nes[si], si, (0,), none), solve(nes[si], si, (0, 1), none)
+        sols[si] = (c_tr, sol)
+        grid = sol[:n_map].reshape(shape[0], shape[1], 2)
+        coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
+    return coef, models, nes, sols, history
