@@ -7,7 +7,7 @@
 
 from __future__ import annotations
 
-from .fit_data import FitResult
+from .fit_data import MAX_SAMPLES, FitResult
 from .fit_per_sensor import HARMONIC_CANDIDATES, fit_per_sensor
 
 __all__ = ["FitResult", "fit", "fit_log", "HARMONIC_CANDIDATES"]
@@ -20,7 +20,7 @@ def fit_log(
     *,
     gap_mm=None,
     path=None,
-    max_samples=2_000_000,
+    max_samples=MAX_SAMPLES,
     shared=False,
 ):
     """Fit the field model to a log (a :class:`Log` or a log file path).

@@ -12,6 +12,7 @@ from .field.model import FieldModel
 from .io.log import Log, concat_logs, iter_log, log_batches
 
 __all__ = [
+    "MAX_SAMPLES",
     "FitResult",
     "first_batch",
     "check_reference",
@@ -21,6 +22,8 @@ __all__ = [
     "subsample",
     "num_rows",
 ]
+
+MAX_SAMPLES = 2_000_000  # a longer log is fitted on an evenly strided subsample of this many
 
 
 @dataclass

@@ -17,7 +17,16 @@ import numpy as np
 from .errors import ModelError
 from .field.basis import basis_matrix, sensor_world_xy
 from .field.model import FieldModel, make_terms, world_components
-from .fit_data import FitResult, check_channels, first_batch, num_rows, pose_batches, residuals, subsample
+from .fit_data import (
+    MAX_SAMPLES,
+    FitResult,
+    check_channels,
+    first_batch,
+    num_rows,
+    pose_batches,
+    residuals,
+    subsample,
+)
 from .io.log import Log
 
 __all__ = ["fit_per_sensor", "select_basis", "HARMONIC_CANDIDATES"]
@@ -236,7 +245,7 @@ def select_basis(source, layout, basis, harmonics, gap_mm, path):
 
 
 def fit_per_sensor(
-    source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=None, max_samples=2_000_000
+    source, basis="separable", harmonics=(1, 5), *, gap_mm=None, path=None, max_samples=MAX_SAMPLES
 ):
     """Fit each sensor's field model to a log (a :class:`Log` or a log file path); see
     :func:`magpipe.fit.fit_log`.  Returns a :class:`FitResult`."""

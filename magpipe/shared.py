@@ -46,7 +46,16 @@ from .errors import ModelError
 from .field.basis import basis_matrix, sensor_world_xy
 from .field.model import make_terms, world_components
 from .field.shared_field import SharedField, mixing, shift_matrix
-from .fit_data import FitResult, check_channels, check_reference, first_batch, num_rows, residuals, subsample
+from .fit_data import (
+    MAX_SAMPLES,
+    FitResult,
+    check_channels,
+    check_reference,
+    first_batch,
+    num_rows,
+    residuals,
+    subsample,
+)
 from .fit_per_sensor import select_basis
 from .io.log import Log, read_log
 from .layout import AXES, load_layout
@@ -367,7 +376,7 @@ def fit_shared(
     positions=True,
     gap_mm=None,
     path=None,
-    max_samples=2_000_000,
+    max_samples=MAX_SAMPLES,
 ):
     """Return the shared fit of a log with reference poses (a :class:`SharedFitResult`):
     one field map of the array, each channel's gain and offset, each sensor's misalignment
