@@ -186,7 +186,7 @@ def simulate(
     *,
     trajectory="zigzag",
     rate_hz=800.0,
-    duration_s=10.0,
+    duration_s=20.0,
     seed=1,
     field="fourier",
     basis="separable",

@@ -20,8 +20,12 @@ def _smoothstep(u):
 
 
 def zigzag(t, duration, pitch, rate):
-    """Kawato-Kim's zigzag: x sweeps two pitches back and forth while y steps along."""
-    n_legs = 8
+    """Kawato-Kim's zigzag: x sweeps two pitches back and forth while y steps along.
+
+    1.2 legs a second, 8 to 24: legs at most ~130 mm/s, and from 20 s on (simulate's
+    default) lines pitch/12 apart, which determine every model fit offers (harmonics to 9,
+    full basis); a short run keeps 8 legs."""
+    n_legs = int(np.clip(round(1.2 * duration), 8, 24))
     u = t / duration * n_legs
     leg = np.floor(u)
     frac = u - leg

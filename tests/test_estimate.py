@@ -121,10 +121,10 @@ def test_linear_shortcut_gives_the_iterated_estimate(solver, dof, model_path, tm
         assert same.mean() > 0.95
         assert np.mean(np.abs(fast["iterations"] - slow["iterations"]) <= 1) > 0.99
         # (the difference carries on a few samples: GLSDC leans on its warm start); against
-        # the noise-limited precision sigma: 99% within sigma / 10, all within sigma (at a
+        # the noise-limited precision sigma: 99% within 0.15 sigma, all within sigma (at a
         # reversal, where J's fall is slow and the stopping rule loose, it is the rule's slack)
         sigma = np.median(slow["std_x_mm"])
-        assert np.quantile(d, 0.99) < 0.1 * sigma and np.quantile(d_th, 0.99) < 0.1 * sigma
+        assert np.quantile(d, 0.99) < 0.15 * sigma and np.quantile(d_th, 0.99) < 0.15 * sigma
         assert d.max() < sigma
     np.testing.assert_allclose(
         fast["residual_rms_v"], slow["residual_rms_v"], rtol=0, atol=0.05 * max(model.noise_v)

@@ -68,3 +68,25 @@ def test_fit_refuses_a_constant_channel(tmp_path, zigzag_log):
     write_log(bad, lg)
     with pytest.raises(ModelError, match=r"column B_y: channel B_y is constant"):
         fit_log(bad)
+
+
+def test_simulate_defaults_determine_every_model_fit_offers(tmp_path):
+    # simulate's default zigzag (20 s, 24 legs pitch/12 apart) against the full basis to
+    # harmonic 9, through the CLI; a 6 s zigzag (8 legs, the old default's spacing) leaves
+    # the 9th harmonic open, and fit says so
+    from click.testing import CliRunner
+
+    from magpipe.cli import main
+    from magpipe.field.model import load_model
+
+    log, model = tmp_path / "d.parquet", tmp_path / "m.json"
+    run = CliRunner().invoke
+    assert run(main, ["simulate", "-o", str(log)]).exit_code == 0
+    res = run(main, ["fit", str(log), "--terms", "full", "--harmonics", "1,3,5,7,9", "-o", str(model)])
+    assert res.exit_code == 0, res.output
+    noise = np.array(list(load_model(model).fit_info["residual_rms_v"].values()))
+    np.testing.assert_allclose(noise, 1e-3, rtol=0.05)  # the simulated 1 mV, nothing left over
+    short = tmp_path / "short.parquet"
+    assert run(main, ["simulate", "--duration", "6", "-o", str(short)]).exit_code == 0
+    res = run(main, ["fit", str(short), "--terms", "full", "--harmonics", "1,3,5,7,9", "-o", str(model)])
+    assert res.exit_code == 1 and "lines further apart" in res.output

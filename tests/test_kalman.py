@@ -138,8 +138,8 @@ def test_three_dof_tracks_sixteen_degrees(solver, model, logs):
 def test_missing_readings(solver, model, logs):
     lg = logs["zigzag"]
     t = lg.t_s
-    one = (t >= 1.2) & (t < 1.7)  # inside a leg: constant velocity across the stretch
-    black = (t >= 3.2) & (t < 3.7)
+    one = (t >= 0.9) & (t < 1.4)  # inside a leg (10 of 0.8 s): constant velocity across
+    black = (t >= 3.3) & (t < 3.8)
     v = lg.readings_v.copy()
     v[one, 2] = np.nan
     v[black] = np.nan
@@ -158,7 +158,7 @@ def test_missing_readings(solver, model, logs):
     assert np.all(tr["flags"][black] & C.F_PREDICTED)
     assert tr.meta["stats"]["events"]["predicted"] == black.sum()
     # back within the bound right after; the prediction kept the period count
-    after = (t >= 3.7) & (t < 4.2)
+    after = (t >= 3.8) & (t < 4.3)
     assert valid[after].all()
     assert tr["flags"][np.argmax(after)] & C.F_ACQUIRED  # too uncertain for a local update
     sig = _bound(model, lg)

@@ -33,7 +33,7 @@ SHARE = Real(0, 1, max_open=True)  # a relative error
     "of t_s, x_mm, y_mm[, theta_rad].",
 )
 @value_option(("--rate", "rate_hz"), 800.0, POSITIVE, "Sampling rate, Hz.")
-@value_option(("--duration", "duration_s"), 10.0, POSITIVE, "Length, s.")
+@value_option(("--duration", "duration_s"), 20.0, POSITIVE, "Length, s.")
 @value_option("--seed", 1, SEED, "Seed of the run's noise.")
 @value_option("--sensor-seed", 0, SEED, "Seed of the sensors' imperfections (the same platen across runs).")
 @choice_option(
