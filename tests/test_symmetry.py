@@ -172,9 +172,11 @@ def test_no_twin_on_either_pattern(pattern, solver, scenario, models, tmp_path):
     assert valid.mean() >= 0.98
     assert not np.any(flags & 16)  # nothing here the motion could not bridge
     if pattern == "crossed":
-        # the Fourier model's own error: 0.7 mm at worst on the clean circle, 1.05 mm where a
-        # spike leaves five channels; a twin would be 36 mm off
-        worst = 1.1 if scenario == "faults" else 1.0
+        # the Fourier model's own error: 0.7 mm at worst on the clean circle; a spike must not
+        # pull the fix away from the motion (nls and glsdc test the prediction with one
+        # channel out: 1.05 -> 0.68 mm); the filters take a 14-sigma spike into an update
+        # whose innovation covariance admits it (0.96 / 1.06 mm); a twin would be 36 mm off
+        worst = 1.1 if scenario == "faults" and solver in ("ekf", "ukf") else 1.0
         assert e[valid].max() < worst, f"{e[valid].max():.3f} mm at sample {np.argmax(np.where(valid, e, 0))}"
     else:
         # the Fourier model alone is far from the superposed matrix (its magnets' errors: the

@@ -244,6 +244,37 @@ def _reject_and_refine(worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac,
 
 
 @njit(cache=True)
+def _one_out(mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc):
+    """The best fix from ``pred`` with one channel left out: (channel, cost, pose), or -1.
+
+    A cold path, for samples that failed a check: a spike on one channel may be explained
+    as well by a pose a millimetre away that fits every channel within a loose model's noise
+    as by the pose the motion predicts with that channel out."""
+    best_c = -1
+    best_cost = np.inf
+    best = np.empty(3)
+    trial_pose = np.empty(3)
+    step, trial, g, g1, a, a1 = sc
+    for c in range(v.shape[0]):
+        if not use[c]:
+            continue
+        use[c] = False
+        for q in range(3):
+            trial_pose[q] = pred[q]
+        cost, _, _ = _refine(
+            mode, v, inv_var, use, trial_pose, n_dof, st, m, h, jac, outside, ws, False,
+            step, trial, g, g1, a, a1,
+        )  # fmt: skip
+        use[c] = True
+        if cost < best_cost:
+            best_cost = cost
+            best_c = c
+            for q in range(3):
+                best[q] = trial_pose[q]
+    return best_c, best_cost, best
+
+
+@njit(cache=True)
 def _worst_channel(v, h, inv_var, use):
     """(index, normalized residual) of the worst used channel, and the second worst's."""
     worst = -1
@@ -266,6 +297,13 @@ def ls_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, r
     work = ls_work(readings_v.shape[1], arrays.sensor_xy.shape[0], arrays.hmax)
     ls_track(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events, work)
     return carry
+
+
+def ls_shift_carry(carry, dx_mm, dy_mm):
+    """Move a carried state by (dx, dy) mm in place (a lattice vector: the same readings)."""
+    for k in (K_X, K_PX):
+        carry[k] += dx_mm
+        carry[k + 1] += dy_mm
 
 
 @njit(cache=True)
@@ -297,7 +335,7 @@ def ls_work(n_ch, n_s, hmax):
     )
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # pieces of a log solve on threads (magpipe.parallel)
 def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events, work):
     """Track a batch of samples; fills ``out`` and updates ``carry`` in place.
 
@@ -524,6 +562,28 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                     worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
                 )
                 iters += it2
+            # one spiked channel may have been explained by a pose away from the motion:
+            # the prediction with one channel out wins where it fits the rest, the channel
+            # left out is an outlier there, and it lies nearer the prediction
+            if (flags & C.F_REJECTED) == 0 and n_use > min_ch:
+                c_out, c_cost, p_out = _one_out(
+                    mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc
+                )
+                if c_out >= 0 and c_cost / max(n_use - 1 - n_dof, 1) <= gate:
+                    d_out = np.hypot(p_out[0] - pred[0], p_out[1] - pred[1])
+                    predict_m(p_out, m, h, jac, outside, ws)
+                    z_out = abs(v[c_out] - h[c_out]) * np.sqrt(inv_var[c_out])
+                    nearer = d_out < np.hypot(pose[0] - pred[0], pose[1] - pred[1])
+                    if z_out > outlier_gate and d_out <= limit and (bad or nearer):
+                        for q in range(3):
+                            pose[q] = p_out[q]
+                        use[c_out] = False
+                        rejected[c_out] += 1
+                        n_use -= 1
+                        dof_left = max(n_use - n_dof, 1)
+                        flags |= C.F_REJECTED
+                        cost = c_cost
+                        jumped = False
             predict_m(pose, m, h, jac, outside, ws)
             normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
             inverse_diag(sc_a, n_dof, diag)
