@@ -8,6 +8,7 @@ residual_rms_v, iterations, std_x_mm, std_y_mm, std_theta_rad, valid, flags, nis
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 
@@ -17,6 +18,7 @@ from .errors import InputError
 from .field.model import load_model
 from .io.log import iter_log, log_batches
 from .io.trajectory import TRAJ_FORMAT, Trajectory
+from .parallel import PARALLEL_SOLVERS, PieceSolver
 from .screen import StuckScreen
 from .solvers import common as C
 from .solvers.base import SolverSettings, get_solver
@@ -24,6 +26,7 @@ from .solvers.base import SolverSettings, get_solver
 # rows per streamed batch: ~1.8 kB of working memory a row (readings, pose outputs, the
 # Parquet pages read and written); 100k keeps a run of any length near 400 MB
 BATCH_ROWS = 100_000
+AUTO_JOBS_ROWS = 200_000  # --jobs auto: shorter logs solve in order (a thread costs more)
 
 __all__ = ["Trajectory", "EstimateResult", "estimate", "estimate_log", "TRAJ_FORMAT"]
 
@@ -124,7 +127,9 @@ def _columns(t, out, pitch, zero_x, zero_y, amp):
     return cols
 
 
-def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total, caltable=None):
+def _run(
+    batches, model, solver_name, settings, noise_v, gap_mm, sink, progress, total, caltable=None, jobs=1
+):
     fingerprint = model.fingerprint()  # of the model as given, before noise or gap
     model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
     arrays = model.arrays()
@@ -136,13 +141,19 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
     gaps = _GapCount()
     first_unc = None
     n = n_valid = 0
+    pieces = None
+    if jobs > 1 and solver_name in PARALLEL_SOLVERS:
+        pieces = PieceSolver(solver, model, settings, inv_var, arrays, st, carry, model.lattice(), jobs)
     t0 = time.perf_counter()
     for lg in batches:
         t = np.ascontiguousarray(lg.t_s, dtype=np.float64)
         gaps.add(t)
         readings = np.ascontiguousarray(screen.apply(t, lg.readings_v), dtype=np.float64)
-        out = np.empty((len(t), C.N_OUT), order="F")  # columns contiguous for the outputs
-        carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
+        if pieces is not None:
+            out = pieces.run(t, readings, rejected, events)
+        else:
+            out = np.empty((len(t), C.N_OUT), order="F")  # columns contiguous for the outputs
+            carry = solver.run_batch(t, readings, inv_var, arrays, st, carry, out, rejected, events)
         cols = _columns(t, out, lay.pitch_mm, lay.zero_x_mm, lay.zero_y_mm, settings.estimate_amplitude)
         if caltable is not None:
             cols = caltable.apply_columns(cols)
@@ -155,6 +166,8 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         if progress is not None:
             progress(len(t), total)
     elapsed = time.perf_counter() - t0
+    if pieces is not None:
+        pieces.close()
     sym = model.lattice()
     warnings = screen.warnings() + gaps.warnings()
     ev = dict(zip(EVENT_NAMES, map(int, events), strict=True))
@@ -195,6 +208,8 @@ def _run(batches, model, solver_name, settings, noise_v, gap_mm, sink, progress,
         "warnings": warnings,
         "time_gaps": gaps.to_dict(),
     }
+    if pieces is not None:
+        stats["pieces"] = pieces.to_dict()
     return info, stats
 
 
@@ -252,7 +267,7 @@ def _log_gap(log, model, gap_mm):
 
 
 def estimate_log(
-    log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=BATCH_ROWS
+    log, model, solver="nls", settings=None, *, noise_v=None, gap_mm=None, batch_rows=BATCH_ROWS, jobs=1
 ):
     """Estimate the trajectory of an in-memory :class:`Log`; return a :class:`Trajectory`.
 
@@ -264,13 +279,24 @@ def estimate_log(
     settings : SolverSettings
     noise_v : reading noise per channel (V rms), default the model's fit residual
     gap_mm : air gap to evaluate the model at (default: the gap it was fitted at)
+    jobs : threads for nls and glsdc (pieces of each batch stitched at the seams, see
+        :mod:`magpipe.parallel`); 1 solves in order
     """
     model = load_model(model)
     model.check_fits(log.layout)
     gap_mm = _log_gap(log, model, gap_mm)
     parts = []
     info, stats = _run(
-        log_batches(log, batch_rows), model, solver, settings, noise_v, gap_mm, parts.append, None, len(log)
+        log_batches(log, batch_rows),
+        model,
+        solver,
+        settings,
+        noise_v,
+        gap_mm,
+        parts.append,
+        None,
+        len(log),
+        jobs=jobs,
     )
     if len(parts) == 1:
         cols = parts[0]
@@ -293,6 +319,7 @@ def estimate(
     force=False,
     progress=None,
     batch_rows=BATCH_ROWS,
+    jobs=1,
 ):
     """Estimate the trajectory of a log file and write it to ``output`` (Parquet, atomic).
 
@@ -300,7 +327,8 @@ def estimate(
     :func:`magpipe.calibrate.apply_cal`), with its outside policy unless
     ``caltable_outside`` (``invalid`` or ``clamp``) is given; ``force`` applies a table
     built for another model or layout.  ``progress(n_done, n_total)`` is called per batch.
-    Returns an :class:`EstimateResult`.
+    ``jobs`` threads solve nls and glsdc in pieces (``auto``: all cores on logs of
+    :data:`AUTO_JOBS_ROWS` rows or more).  Returns an :class:`EstimateResult`.
     """
     import pyarrow.parquet as pq
 
@@ -316,6 +344,8 @@ def estimate(
     model.check_fits(first.layout, log_path, model_path)
     gap_mm = _log_gap(first, model, gap_mm)
     total = pq.ParquetFile(str(log_path)).metadata.num_rows
+    if jobs == "auto":
+        jobs = (os.cpu_count() or 1) if total >= AUTO_JOBS_ROWS else 1
     cal = None
     if caltable is not None:
         from .caltable import load_caltable
@@ -330,7 +360,7 @@ def estimate(
     writer = TableWriter(output, {"format": TRAJ_FORMAT, "log": str(log_path), "model_path": str(model_path)})
     with writer:
         info, stats = _run(
-            all_batches(), model, solver, settings, noise_v, gap_mm, writer.write, progress, total, cal
+            all_batches(), model, solver, settings, noise_v, gap_mm, writer.write, progress, total, cal, jobs
         )
         writer.footer = {**info, "stats": stats, "caltable": None if cal is None else cal.describe(caltable)}
     return EstimateResult(

@@ -76,6 +76,14 @@ def _progress_bar(quiet, label):
     help="Rows per streamed batch (memory ~1.8 kB a row).",
 )
 @click.option(
+    "--jobs",
+    default="auto",
+    show_default=True,
+    callback=lambda ctx, param, value: _jobs(value),
+    help="Threads for nls and glsdc: pieces of each batch solved at once and stitched at the "
+    "seams (auto: all cores on logs of 200k rows or more; 1: in order).",
+)
+@click.option(
     "--min-valid",
     default=0.5,
     type=Real(0, 1),
@@ -95,6 +103,7 @@ def estimate(
     caltable_outside,
     force,
     batch_rows,
+    jobs,
     min_valid,
     quiet,
     output,
@@ -119,6 +128,7 @@ def estimate(
             force=force,
             progress=progress,
             batch_rows=batch_rows,
+            jobs=jobs,
         )
     finally:
         if close:
@@ -134,6 +144,18 @@ def estimate(
             f"({100 * res.valid / res.samples:.1f} %), below --min-valid {min_valid:g}; "
             "the output is written, but check the model, --dof and the layout"
         )
+
+
+def _jobs(value):
+    if value == "auto":
+        return value
+    try:
+        n = int(value)
+    except ValueError:
+        raise click.BadParameter(f"expected a whole number of threads or auto; got {value!r}") from None
+    if n < 1:
+        raise click.BadParameter(f"must be at least 1; got {value!r}")
+    return n
 
 
 def _reacquire_warning(res, dof):

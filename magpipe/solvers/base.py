@@ -151,6 +151,11 @@ class Solver:
     def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
         raise NotImplementedError
 
+    def shift_carry(self, carry, dx_mm, dy_mm):
+        """Move a carried state by a lattice vector (dx, dy) mm in place, where the solver's
+        samples may be solved in pieces (:mod:`magpipe.parallel`)."""
+        raise NotImplementedError(f"the {self.name} solver is not solved in pieces")
+
     def check(self, model, settings):
         """Raise InputError where the solver cannot serve this model and settings."""
         if settings.estimate_amplitude:

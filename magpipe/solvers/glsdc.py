@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from .base import Solver
-from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_batch
+from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_batch, ls_shift_carry
 
 
 class GLSDC(Solver):
     name = "glsdc"
     description = "Gaussian least-squares differential correction with scale alpha (Kawato-Kim)"
     carry_size = CARRY_SIZE
+    shift_carry = staticmethod(ls_shift_carry)
 
     def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
         return ls_batch(

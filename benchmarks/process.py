@@ -1,0 +1,153 @@
+"""Whole-process figures of ``magpipe estimate`` against the floors a user's machine sets.
+
+    make bench                            # part of it
+    python benchmarks/process.py          # 1M samples (a few minutes on 2 cores)
+    python benchmarks/process.py --quick  # 100k samples, a smoke run
+
+What a Makefile over many logs sees is the whole process: interpreter start, imports,
+loading the compiled kernels, reading, solving, writing.  Each figure is the wall time of a
+fresh ``magpipe`` process (the median of several runs) and its peak RSS, set beside two
+floors measured in the same run:
+
+- start-up: ``python -c "import numpy, pandas, pyarrow.parquet"``;
+- I/O: a process that reads the log with pyarrow and writes a 14-column Parquet table of
+  the same rows (what ``estimate`` must do whatever it solves).
+
+The targets are issue 16's; a ratio above its target is marked ``over``.  The model is the
+121-term one (full basis, harmonics 1,3,5,7,9) on kawato3's three two-axis sensors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from magpipe.fit import fit_log  # noqa: E402
+from magpipe.simulate import simulate  # noqa: E402
+
+MAGPIPE = [sys.executable, "-m", "magpipe"]
+H = (1, 3, 5, 7, 9)
+
+# the floor of reading a log and writing a trajectory-sized table of the same rows
+IO_FLOOR = """
+import sys, numpy as np, pyarrow as pa, pyarrow.parquet as pq
+src, dst = sys.argv[1], sys.argv[2]
+f = pq.ParquetFile(src)
+w = None
+for b in f.iter_batches(batch_size=262144):
+    n = b.num_rows
+    cols = {c: b.column(c) for c in ("t_s",)}
+    for i in range(13):
+        cols[f"c{i}"] = pa.array(np.zeros(n))
+    t = pa.table(cols)
+    if w is None:
+        w = pq.ParquetWriter(dst, t.schema)
+    w.write_table(t)
+w.close()
+"""
+
+
+def timed(cmd, repeat):
+    """(median wall s, max peak RSS MB) of ``cmd`` run ``repeat`` times as a fresh process."""
+    walls, rss = [], []
+    for _ in range(repeat):
+        out = subprocess.run(
+            ["/usr/bin/time", "-f", "%e %M", *cmd], capture_output=True, text=True, env=_env()
+        )
+        if out.returncode not in (0, 3):  # 3: the valid-share gate, still a full run
+            raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{out.stderr}")
+        wall, kb = out.stderr.strip().splitlines()[-1].split()
+        walls.append(float(wall))
+        rss.append(int(kb) / 1024)
+    return statistics.median(walls), max(rss)
+
+
+def _env():
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _estimate(log, model, out, solver, dof, *extra):
+    return [
+        *MAGPIPE, "estimate", str(log), "--model", str(model), "--solver", solver,
+        "--dof", str(dof), *extra, "-o", str(out),
+    ]  # fmt: skip
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="100k samples instead of 1M")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per figure (the median)")
+    args = ap.parse_args()
+    n = 100_000 if args.quick else 1_000_000
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fitlog = tmp / "fit.parquet"
+        sim = dict(basis="full", harmonics=H)
+        simulate("kawato3", fitlog, trajectory="raster", duration_s=60, rate_hz=2000, seed=3, **sim)
+        model = tmp / "model.json"
+        fit_log(fitlog, "full", H).model.save(model)
+        small = tmp / "small.parquet"
+        simulate("kawato3", small, trajectory="zigzag", duration_s=0.125, rate_hz=800, seed=5, **sim)
+        big = tmp / "big.parquet"
+        simulate("kawato3", big, trajectory="zigzag", duration_s=n / 10_000, rate_hz=10_000, seed=4, **sim)
+        out = tmp / "t.parquet"
+        for s in ("nls", "glsdc", "ekf", "ukf"):  # warm the kernel caches, untimed
+            timed(_estimate(small, model, out, s, 3), 1)
+            timed(_estimate(small, model, out, s, 2), 1)
+
+        imports, _ = timed([sys.executable, "-c", "import numpy, pandas, pyarrow.parquet"], 2 * args.repeat)
+        helps, _ = timed([*MAGPIPE, "--help"], 2 * args.repeat)
+        rows.append(("magpipe --help", "", f"{helps:.2f}", "", f"{helps / imports:.2f}x imports", ""))
+        for s in ("nls", "ukf"):
+            wall, rss = timed(_estimate(small, model, out, s, 3), 2 * args.repeat)
+            rows.append(
+                (f"estimate 100 samples, {s}", "", f"{wall:.2f}", f"{rss:.0f}",
+                 f"{wall / imports:.2f}x imports", _mark(wall / imports, 1.5))
+            )  # fmt: skip
+        io_script = tmp / "io_floor.py"
+        io_script.write_text(IO_FLOOR)
+        floor, floor_rss = timed([sys.executable, str(io_script), str(big), str(out)], args.repeat)
+        rows.append(
+            (f"I/O floor, {n:,} rows", f"{n / floor:,.0f}", f"{floor:.2f}", f"{floor_rss:.0f}", "1.00x", "")
+        )
+        targets = {("nls", 2): 2.5, ("ukf", 2): 3.0, ("nls", 3): 3.5, ("ukf", 3): 4.5}
+        seq = {}
+        for (s, dof), target in targets.items():
+            wall, rss = timed(_estimate(big, model, out, s, dof, "--jobs", "1"), args.repeat)
+            seq[s, dof] = wall
+            rows.append(
+                (f"estimate {n:,}, {s} dof {dof}", f"{n / wall:,.0f}", f"{wall:.2f}", f"{rss:.0f}",
+                 f"{wall / floor:.2f}x floor", _mark(wall / floor, target))
+            )  # fmt: skip
+        for dof in (2, 3):
+            wall, rss = timed(_estimate(big, model, out, "nls", dof, "--jobs", "2"), args.repeat)
+            speedup = seq["nls", dof] / wall
+            verdict = "ok" if speedup >= 1.6 else "under"
+            rows.append(
+                (f"estimate {n:,}, nls dof {dof} --jobs 2", f"{n / wall:,.0f}", f"{wall:.2f}",
+                 f"{rss:.0f}", f"{speedup:.2f}x in order", f">= 1.6: {verdict}")
+            )  # fmt: skip
+    print(f"python -c 'import numpy, pandas, pyarrow.parquet': {imports:.2f} s (median)")
+    head = ("run", "samples/s", "wall s", "peak MB", "ratio", "target")
+    widths = [max(len(str(r[i])) for r in [*rows, head]) for i in range(len(head))]
+    for r in [head, *rows]:
+        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)))
+
+
+def _mark(ratio, target):
+    return f"<= {target:g}: {'ok' if ratio <= target else 'over'}"
+
+
+if __name__ == "__main__":
+    main()
