@@ -28,6 +28,7 @@ from .caltable import (
 from .errors import FormatError, InputError
 from .io.log import LOG_FORMAT, Log
 from .layout import Layout
+from .lut_surface import SURFACES, SplineSurface
 
 __all__ = [
     "CalTable",  # the table and its loader live in magpipe.caltable; here for old imports
@@ -203,6 +204,7 @@ def build_lut(
     min_count=DEFAULT_MIN_COUNT,
     fill="none",
     outside="invalid",
+    surface="cells",
 ):
     """Build a calibration table from a trajectory and its reference; return a :class:`CalTable`.
 
@@ -215,6 +217,10 @@ def build_lut(
     min_count : int, fewest valid samples for a cell not to be empty
     fill : ``none`` or ``nearest``, the rule for empty cells (see the module docstring)
     outside : ``invalid`` or ``clamp``, the policy stored in the table for applying it
+    surface : ``cells``: each cell holds the mean error of its samples; ``spline``: a
+        smoothing cubic B-spline over every sample, knots one cell apart, at the cell centres
+        (:mod:`magpipe.lut_surface`); a cell is then empty only outside the run's swept area
+        (cells with a sample, gaps of up to two cells between them bridged)
     """
     cell = float(cell_mm)
     if not np.isfinite(cell) or cell <= 0:
@@ -225,6 +231,8 @@ def build_lut(
         raise InputError(f"fill must be one of {', '.join(FILL_RULES)}; got {fill!r}")
     if outside not in OUTSIDE_POLICIES:
         raise InputError(f"outside policy must be one of {', '.join(OUTSIDE_POLICIES)}; got {outside!r}")
+    if surface not in SURFACES:
+        raise InputError(f"surface must be one of {', '.join(SURFACES)}; got {surface!r}")
     meta, traj_batches, traj_label, traj_cols = _traj_source(trajectory)
     if "layout" not in meta or "model" not in meta:
         raise FormatError(
@@ -278,6 +286,7 @@ def build_lut(
 
     # the errors, cell by cell
     stats = _CellStats(shape[0] * shape[1], len(qs))
+    spline = SplineSurface((0.0, 0.0), step[0], shape, len(qs)) if surface == "spline" else None
     n_used = 0
     ss = np.zeros(len(qs))
     for tb, rb in _joined(traj_batches(est_names), ref_batches(ref_names), traj_label, ref_label):
@@ -294,12 +303,24 @@ def build_lut(
         iu = np.clip(np.floor(u / step[0]).astype(np.int64), 0, shape[0] - 1)
         iv = np.clip(np.floor(v / step[1]).astype(np.int64), 0, shape[1] - 1)
         stats.add(iu * shape[1] + iv, e[ok])
+        if spline is not None:
+            spline.add(u, v, e[ok])
         n_used += int(ok.sum())
         ss += (e[ok] ** 2).sum(0)
     if n_used == 0:
         raise InputError("no valid sample of the trajectory has a finite reference", path=traj_label)
     count = stats.n.reshape(shape).astype(np.int64)
     empty = count < int(min_count)
+    surface_info = None
+    if spline is not None:
+        from .fieldmap_coverage import covered_cells
+
+        values, chosen = spline.values()
+        empty = ~covered_cells(count, 1)
+        surface_info = {
+            "kind": "smoothing cubic B-spline over the samples, knots one cell apart, at the cell centres",
+            "smooth": {q: chosen[k] for k, q in enumerate(qs)},
+        }
     if empty.all():
         raise InputError(
             f"no cell holds {min_count} valid samples ({n_used} samples over "
@@ -310,7 +331,8 @@ def build_lut(
     err, std = {}, {}
     with np.errstate(invalid="ignore", divide="ignore"):
         for k, q in enumerate(qs):
-            err[q] = np.where(empty, np.nan, stats.mean[:, k].reshape(shape))
+            mean = stats.mean[:, k].reshape(shape) if spline is None else values[:, :, k]
+            err[q] = np.where(empty, np.nan, mean)
             var = stats.m2[:, k].reshape(shape) / (count - 1)
             std[q] = np.where(empty | (count < 2), np.nan, np.sqrt(var))
     filled = np.zeros(shape, bool)
@@ -337,6 +359,7 @@ def build_lut(
         "min_count": int(min_count),
         "fill": fill,
         "outside": outside,
+        "surface": surface_info or "cells: each cell's mean error",
         "interpolation": "bilinear between cell centres (scipy RegularGridInterpolator), "
         "constant over the outer half of border cells; none where it touches "
         "an empty cell",
@@ -433,6 +456,7 @@ def calibrate(
     model=None,
     map_step_mm=None,
     smooth="auto",
+    surface="cells",
 ):
     """Build a calibration and write it: a table (``lut``) or a field-mapped model (``field``).
 
@@ -470,6 +494,7 @@ def calibrate(
         min_count=DEFAULT_MIN_COUNT if min_count is None else min_count,
         fill=fill,
         outside=outside,
+        surface=surface,
     )
     if output is not None:
         table.save(output)

@@ -26,6 +26,7 @@ __all__ = [
     "ref_poses",
     "pose_batches",
     "curvature_penalty",
+    "spline_terms",
     "design_rows",
     "design_rows_weighted",
     "NormalEquations",
@@ -88,6 +89,16 @@ def curvature_penalty(gx, gy, n_comp):
     return sp.kron(p, sp.identity(n_comp)).tocsc()
 
 
+def spline_terms(px, py, origin, step, shape):
+    """The 16 B-spline weights (n, 16) of world points on a grid and their knots' flat
+    indices (n, 16) (ix-major); the points must lie on the grid."""
+    iu, iv, u, v, _ = grid_cells(px, py, origin, step, shape)
+    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    w16 = (wu[:, :, None] * wv[:, None, :]).reshape(len(iu), 16)
+    a, b = np.repeat(np.arange(4), 4), np.tile(np.arange(4), 4)
+    return w16, (iu[:, None] + a) * shape[1] + (iv[:, None] + b)
+
+
 def design_rows(px, py, th, origin, step, shape, comps, axis, gain_col=None):
     """Sparse rows (n, Gx*Gy*n_comp [+ 1]) of one channel: the map's coefficients -> the reading.
 
@@ -96,13 +107,8 @@ def design_rows(px, py, th, origin, step, shape, comps, axis, gain_col=None):
     """
     import scipy.sparse as sp
 
-    iu, iv, u, v, _ = grid_cells(px, py, origin, step, shape)
-    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    w16, node = spline_terms(px, py, origin, step, shape)
     n, n_comp = len(px), len(comps)
-    w16 = (wu[:, :, None] * wv[:, None, :]).reshape(n, 16)
-    a = np.repeat(np.arange(4), 4)
-    b = np.tile(np.arange(4), 4)
-    node = (iu[:, None] + a) * shape[1] + (iv[:, None] + b)  # (n, 16)
     c, s = np.cos(th), np.sin(th)
     data, cols = [], []
     for ci, j in enumerate(comps):
@@ -132,13 +138,8 @@ def design_rows_weighted(px, py, origin, step, shape, factors, extra):
     by ``factors[ci]`` (n,)) and ``extra`` (n, P) dense columns, to the reading."""
     import scipy.sparse as sp
 
-    iu, iv, u, v, _ = grid_cells(px, py, origin, step, shape)
-    wu, wv = bspline3_weights(u), bspline3_weights(v)
+    w16, node = spline_terms(px, py, origin, step, shape)
     n, n_comp = len(px), len(factors)
-    w16 = (wu[:, :, None] * wv[:, None, :]).reshape(n, 16)
-    a = np.repeat(np.arange(4), 4)
-    b = np.tile(np.arange(4), 4)
-    node = (iu[:, None] + a) * shape[1] + (iv[:, None] + b)
     n_map = shape[0] * shape[1] * n_comp
     data = [w16 * f[:, None] for f in factors] + [extra]
     cols = [node * n_comp + ci for ci in range(n_comp)] + [

@@ -52,6 +52,13 @@ def _map_step(ctx, param, value):
     "lut: the table's policy beyond its edges (invalid: valid=false; clamp: the "
     "edge value); both set flag 64.",
 )
+@choice_option(
+    "--surface",
+    ["cells", "spline"],
+    "lut: each cell holds its samples' mean error (cells), or a smoothing cubic B-spline "
+    "over all samples, knots one cell apart, at the cell centres (spline: fills between "
+    "a run's passes).",
+)
 @file_option("--model", "model_path", default=None, help="field: the model JSON to add residual maps to.")
 @click.option(
     "--map-step-mm",
@@ -77,6 +84,7 @@ def calibrate(
     min_count,
     fill,
     outside,
+    surface,
     model_path,
     map_step_mm,
     smooth,
@@ -108,6 +116,7 @@ def calibrate(
         min_count=min_count,
         fill=fill,
         outside=outside,
+        surface=surface,
         model=model_path,
         map_step_mm=map_step_mm,
         smooth=positive_or_auto(smooth),
