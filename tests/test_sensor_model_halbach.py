@@ -78,7 +78,7 @@ def calibrated(request, tmp_path_factory):
         "-o",
         log,
     )
-    _run("fit", log, "--terms", "full", "--harmonics", "1,3,5", "-o", d / "m.json")
+    _run("fit", log, "--terms", "full", "--harmonics", "1,3,5", "--gap-mm", 2.5, "-o", d / "m.json")
     # 1 mm knots, as auto chooses on this run (tests/test_fieldmap.py tests the choice)
     cal = ("calibrate", "--reference", log, "--kind", "field", "--model", d / "m.json", "--map-step-mm", 1)
     r = _run(*cal, "-o", d / "cal.json")
