@@ -333,6 +333,7 @@ def estimate(
     import pyarrow.parquet as pq
 
     from .atomic import check_not_input
+    from .io.prefetch import WriteBehind, read_ahead
     from .io.table import TableWriter
 
     check_not_input(output, [log_path, model_path, caltable])
@@ -359,9 +360,21 @@ def estimate(
 
     writer = TableWriter(output, {"format": TRAJ_FORMAT, "log": str(log_path), "model_path": str(model_path)})
     with writer:
-        info, stats = _run(
-            all_batches(), model, solver, settings, noise_v, gap_mm, writer.write, progress, total, cal, jobs
-        )
+        # the next batch read and the last one written on threads while this one solves
+        with WriteBehind(writer.write) as sink:
+            info, stats = _run(
+                read_ahead(all_batches()),
+                model,
+                solver,
+                settings,
+                noise_v,
+                gap_mm,
+                sink,
+                progress,
+                total,
+                cal,
+                jobs,
+            )
         writer.footer = {**info, "stats": stats, "caltable": None if cal is None else cal.describe(caltable)}
     return EstimateResult(
         str(output),
