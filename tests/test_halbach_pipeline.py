@@ -52,28 +52,30 @@ def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
     before = estimate_log(circle, base, "nls", settings)
     after = estimate_log(circle, mapped, "nls", settings)
 
-    def rmse(tr):
-        ok = tr["valid"]
-        ex = tr["x_mm"][ok] - circle.reference["x_mm"][ok]
-        ey = tr["y_mm"][ok] - circle.reference["y_mm"][ok]
-        return 1e3 * np.sqrt(np.mean(ex**2)), 1e3 * np.sqrt(np.mean(ey**2)), ok.mean()
+    def rmse_and_bound(tr, model, sel):
+        """RMSE x, y (um) over the samples ``sel`` and the Cramer-Rao bound there of the
+        sensors' own 1 mV noise (sample_data/regenerate.sh), not the model's assumed noise."""
+        ref = [circle.reference[c][sel] for c in ("x_mm", "y_mm", "theta_rad")]
+        err = np.column_stack([tr["x_mm"][sel] - ref[0], tr["y_mm"][sel] - ref[1]])
+        noise = np.full(len(model.channels), 1e-3)
+        bound = 1e3 * rms_bound(crlb_std(model, *ref, dof=3, noise_v=noise))[:2]
+        return 1e3 * np.sqrt(np.mean(err**2, axis=0)), bound
 
-    bx, by, _ = rmse(before)
-    ax, ay, valid = rmse(after)
-    # the README's figures: ~340 / 510 um before, ~12 / 16 um after over every valid sample
-    # (the approach from the origin is outside the maps: the plain model's error there)
-    assert 200 < bx < 600 and 300 < by < 800  # the stated raw error of the best Fourier model
-    assert ax < 25 and ay < 25
-    assert valid > 0.99
-    # inside the mapped area: within 1.5x the Cramer-Rao bound of the sensors' own noise
-    # (1 mV, sample_data/regenerate.sh), not of the calibrated model's assumed noise
+    # the plain Fourier model: 272 / 526 um (the README's table), 52 / 73x the bound; its
+    # error is the field's own (the magnets' errors), far above what the noise allows
+    raw, raw_bound = rmse_and_bound(before, base, before["valid"])
+    np.testing.assert_array_less([40, 55], raw / raw_bound)
+    np.testing.assert_array_less(raw / raw_bound, [66, 92])
+    # with the maps, over every valid sample: 8.6 / 11.0 um, 1.51 / 1.33x the bound (the
+    # approach from the origin is outside the maps: the plain model's error there)
+    assert after["valid"].mean() > 0.99
+    cal, cal_bound = rmse_and_bound(after, mapped, after["valid"])
+    np.testing.assert_array_less(cal / cal_bound, 1.8)
+    # inside the mapped area: 1.31 / 1.17x the bound
     inside = after["valid"] & ((after["flags"] & F_OUTSIDE_MAP) == 0)
     assert inside.mean() > 0.9
-    ref = [circle.reference[c][inside] for c in ("x_mm", "y_mm", "theta_rad")]
-    bound = 1e3 * rms_bound(crlb_std(mapped, *ref, dof=3, noise_v=np.full(len(mapped.channels), 1e-3)))
-    err = np.column_stack([after["x_mm"][inside] - ref[0], after["y_mm"][inside] - ref[1]])
-    rmse_in = 1e3 * np.sqrt(np.mean(err**2, axis=0))
-    np.testing.assert_array_less(rmse_in, 1.5 * bound[:2])
+    rmse_in, bound_in = rmse_and_bound(after, mapped, inside)
+    np.testing.assert_array_less(rmse_in, 1.5 * bound_in)
     # no NaN pose marked valid, and the samples outside the maps are flagged and counted
     assert np.all(np.isfinite(after["x_mm"][after["valid"]]))
     assert after.meta["stats"]["events"]["outside_map"] > 0
