@@ -162,8 +162,8 @@ def fit_sensor_model(
     together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
     the last pass, the last pass's solutions (training rows, all rows), the passes' parameters).
 
-    A sensor stops at the pass after which its held-out residual no longer falls (by
-    :data:`PHYS_GAIN`) and keeps the parameters before it; a last pass refits the maps alone
+    A sensor stops at the pass whose step would no longer cut its held-out residual (by
+    :data:`PHYS_GAIN`), staying where the step before led; a last pass refits the maps alone
     at the final parameters."""
     from .field.sensor_axes import laplace_z
 
