@@ -128,7 +128,7 @@ def filterpy_ukf(lg, model, n, settings):
     return out
 
 
-def bench_model(label, lg, model, n_mag, n_peer, rows):
+def bench_model(label, lg, model, n_mag, n_peer, rows, peers=True):
     settings = SolverSettings()
     bound = 1e3 * rms_bound(crlb_std(model, lg.reference["x_mm"][:n_mag], lg.reference["y_mm"][:n_mag]))
     sub = lg.slice(slice(0, n_mag))
@@ -141,6 +141,11 @@ def bench_model(label, lg, model, n_mag, n_peer, rows):
             continue
         el, tr = _timed(lambda s=solver: estimate_log(sub, model, s, settings))
         res[solver] = (n_mag / el, _rmse(tr["x_mm"], tr["y_mm"], lg), tr)
+    rows.append((label, "CRLB (rms)", "", "", f"{bound[0]:.2f} / {bound[1]:.2f}", ""))
+    if not peers:
+        for solver, (rate, rmse, _) in res.items():
+            rows.append((label, solver, f"{rate:,.0f}", "", f"{rmse[0]:.2f} / {rmse[1]:.2f}", ""))
+        return
     # the peers get the same best-of-3 as magpipe (their short runs are the noisiest)
     el, ls = _timed(lambda: scipy_least_squares(lg, model, n_peer))
     ls_rate = n_peer / el
@@ -148,7 +153,6 @@ def bench_model(label, lg, model, n_mag, n_peer, rows):
     fp_rate = n_peer / el
     ls_rmse = _rmse(ls[:, 0], ls[:, 1], lg, n_peer)
     fp_rmse = _rmse(fp[:, 0], fp[:, 1], lg, n_peer)
-    rows.append((label, "CRLB (rms)", "", "", f"{bound[0]:.2f} / {bound[1]:.2f}", ""))
     for solver, (rate, rmse, tr) in res.items():
         if solver in ("nls", "glsdc"):
             peer, prate, prmse = "scipy least_squares", ls_rate, ls_rmse
@@ -202,6 +206,11 @@ def main():
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--big", action="store_true", help="also the 50M-sample memory check")
     ap.add_argument("--big-only", action="store_true", help="only the 50M-sample memory check")
+    ap.add_argument(
+        "--kernels-only",
+        action="store_true",
+        help="magpipe's in-process rates only (no peers): for a refactor's before/after",
+    )
     args = ap.parse_args()
     if args.big_only:
         with tempfile.TemporaryDirectory() as tmp:
@@ -222,7 +231,9 @@ def main():
         simulate("kawato3", runlog, trajectory="zigzag", duration_s=n_mag / 10_000, rate_hz=10_000, seed=2)
         lg = read_log(runlog)
         sep = fit_log(fitlog, "separable", (1, 5)).model
-        bench_model("kawato3, separable h=1,5 (9 terms/ch)", lg, sep, n_mag, n_peer, rows)
+        bench_model(
+            "kawato3, separable h=1,5 (9 terms/ch)", lg, sep, n_mag, n_peer, rows, not args.kernels_only
+        )
         fitlog_f = Path(tmp) / "fit_full.parquet"
         simulate(
             "kawato3",
@@ -247,7 +258,13 @@ def main():
         )
         full = fit_log(fitlog_f, "full", (1, 3, 5, 7, 9)).model
         bench_model(
-            "kawato3, full h=1..9 (121 terms/ch)", read_log(runlog_f), full, n_mag // 10, n_peer // 2, rows
+            "kawato3, full h=1..9 (121 terms/ch)",
+            read_log(runlog_f),
+            full,
+            n_mag // 10,
+            n_peer // 2,
+            rows,
+            not args.kernels_only,
         )
         mem = bench_memory(tmp) if args.big else None
     head = ("model", "solver", "samples/s", "peer samples/s", "RMSE x / y um", "ratio")

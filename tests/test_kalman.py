@@ -14,7 +14,8 @@ from magpipe.io.log import read_log
 from magpipe.simulate import simulate
 from magpipe.solvers import common as C
 from magpipe.solvers.base import SolverSettings, get_solver
-from magpipe.solvers.kf_common import amplitude_arrays, chol_psd, repair_cov
+from magpipe.solvers.kalman import amplitude_arrays
+from magpipe.solvers.linalg import chol_psd, repair_cov
 
 FILTERS = ["ekf", "ukf"]
 PITCH = 50.8

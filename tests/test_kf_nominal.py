@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from magpipe.solvers.kf_common import NX_MAX
 from magpipe.solvers.kf_nominal import ekf_nominal, ukf_nominal
+from magpipe.solvers.kf_state import NX_MAX
 
 N_CH = 6
 

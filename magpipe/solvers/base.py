@@ -168,8 +168,8 @@ class Solver:
 REGISTRY = {
     "nls": "magpipe.solvers.nls:NLS",
     "glsdc": "magpipe.solvers.glsdc:GLSDC",
-    "ekf": "magpipe.solvers.ekf:EKF",
-    "ukf": "magpipe.solvers.ukf:UKF",
+    "ekf": "magpipe.solvers.kalman:EKF",
+    "ukf": "magpipe.solvers.kalman:UKF",
 }
 SOLVERS = tuple(REGISTRY)
 

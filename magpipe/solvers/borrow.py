@@ -20,7 +20,20 @@ from numba.extending import intrinsic
 
 from ..field.model import ModelArrays
 
-__all__ = ["borrow", "borrow_model"]
+__all__ = ["borrow", "borrow_all", "borrow_model"]
+
+
+def _borrowed(context, builder, aryty, value):
+    src = context.make_array(aryty)(context, builder, value=value)
+    dst = context.make_array(aryty)(context, builder)
+    dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
+    dst.parent = cgutils.get_null_value(dst.parent.type)
+    dst.nitems = src.nitems
+    dst.itemsize = src.itemsize
+    dst.data = src.data
+    dst.shape = src.shape
+    dst.strides = src.strides
+    return dst._getvalue()
 
 
 @intrinsic
@@ -30,19 +43,29 @@ def borrow(typingctx, arr):
         return None
 
     def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        src = context.make_array(aryty)(context, builder, value=args[0])
-        dst = context.make_array(aryty)(context, builder)
-        dst.meminfo = cgutils.get_null_value(dst.meminfo.type)
-        dst.parent = cgutils.get_null_value(dst.parent.type)
-        dst.nitems = src.nitems
-        dst.itemsize = src.itemsize
-        dst.data = src.data
-        dst.shape = src.shape
-        dst.strides = src.strides
-        return dst._getvalue()
+        return _borrowed(context, builder, signature.args[0], args[0])
 
     return arr(arr), codegen
+
+
+@intrinsic
+def borrow_all(typingctx, tup):
+    """The (named) tuple ``tup`` with every array in it borrowed, other fields as they are:
+    a work set whose fields pass to calls without reference counts (``w.h``, not ``w[1]``)."""
+    if not isinstance(tup, types.BaseTuple):
+        return None
+
+    def codegen(context, builder, signature, args):
+        tupty = signature.args[0]
+        out = cgutils.get_null_value(context.get_value_type(tupty))
+        for i, ty in enumerate(tupty.types):
+            v = builder.extract_value(args[0], i)
+            if isinstance(ty, types.Array):
+                v = _borrowed(context, builder, ty, v)
+            out = builder.insert_value(out, v, i)
+        return out
+
+    return tup(tup), codegen
 
 
 @njit(cache=True)

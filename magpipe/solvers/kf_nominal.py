@@ -2,7 +2,7 @@
 
 Nearly every sample of a run takes this update, so it has its own code, specialized to
 the state [pose (dof), velocity (dof)] (no amplitude gains). :func:`magpipe.solvers.
-kf_common.kf_track` tries it first and uses its general hypotheses only where it is
+kf_track.kf_track` tries it first and uses its general hypotheses only where it is
 rejected. Both functions leave ``x`` and ``p`` alone when they reject the update.
 
 EKF, in information form: the readings depend on the pose alone (H = [Hp 0]), so with
@@ -17,7 +17,7 @@ which equal the covariance form's K = P H^T S^-1, (I - K H) P and nu^T S^-1 nu (
 matrix inversion lemma), at a fraction of the cost of factoring S (C x C).
 
 UKF: S = Syy + R has full rank, so it is factored (Cholesky); the rest as in
-:func:`magpipe.solvers.kf_common._apply_gain`, without divisions or square roots where
+:func:`magpipe.solvers.kf_update.apply_gain`, without divisions or square roots where
 squared comparisons do.
 """
 
