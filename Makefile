@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test bench bench-batch lint clean clean-cache fresh-cache
+.PHONY: install precompile demo test bench bench-batch lint clean clean-cache fresh-cache
 
 install: $(STAMP)
 
@@ -11,7 +11,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q -e '.[dev,dask]'
+	$(BIN)/python -m magpipe.precompile
 	touch $(STAMP)
+
+# every solver's kernels compiled and cached beside the sources (make install does it once;
+# again after clean-cache, or after fresh-cache dropped stale caches)
+precompile:
+	$(BIN)/python -m magpipe.precompile
 
 MP := $(BIN)/magpipe
 SD := sample_data
