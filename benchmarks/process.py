@@ -98,7 +98,7 @@ def main():
         model = tmp / "model.json"
         fit_log(fitlog, "full", H).model.save(model)
         small = tmp / "small.parquet"
-        simulate("kawato3", small, trajectory="zigzag", duration_s=0.125, rate_hz=800, seed=5, **sim)
+        simulate("kawato3", small, trajectory="standstill", duration_s=0.125, rate_hz=800, seed=5, **sim)
         big = tmp / "big.parquet"
         simulate("kawato3", big, trajectory="zigzag", duration_s=n / 10_000, rate_hz=10_000, seed=4, **sim)
         out = tmp / "t.parquet"

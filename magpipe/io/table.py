@@ -38,6 +38,22 @@ def _schema(columns, meta):
     return pa.schema(fields, metadata={META_KEY: json.dumps(meta).encode()})
 
 
+def _arrow(values, typ):
+    """An Arrow array of a numpy column, from its buffer where the kinds match (``pa.array``
+    imports pandas: 0.4 s of a short run's start)."""
+    import pyarrow as pa
+
+    arr = np.asarray(values)
+    if pa.types.is_boolean(typ) and arr.dtype == bool:
+        bits = np.packbits(arr, bitorder="little")
+        return pa.Array.from_buffers(typ, len(arr), [None, pa.py_buffer(bits)])
+    kind = "i" if pa.types.is_integer(typ) else "f"
+    if arr.ndim == 1 and arr.dtype.kind == kind:
+        data = np.ascontiguousarray(arr, dtype=np.int64 if kind == "i" else np.float64)
+        return pa.Array.from_buffers(typ, len(data), [None, pa.py_buffer(data)])
+    return pa.array(arr, type=typ)
+
+
 class TableWriter:
     """Stream batches of columns into a Parquet file, atomically.
 
@@ -71,7 +87,7 @@ class TableWriter:
             self._writer = pq.ParquetWriter(
                 str(self._tmp), self._schema, compression=self.compression, use_dictionary=coded
             )
-        arrays = [pa.array(np.asarray(columns[f.name]), type=f.type) for f in self._schema]
+        arrays = [_arrow(columns[f.name], f.type) for f in self._schema]
         self._writer.write_table(pa.Table.from_arrays(arrays, schema=self._schema))
         self.rows += len(arrays[0]) if arrays else 0
 
@@ -148,9 +164,22 @@ def read_meta(path, expected_format=None):
     return open_table(path, expected_format)[1]
 
 
+def _numpy(col):
+    """A writable numpy copy of a null-free primitive Arrow array, from its data buffer
+    (pyarrow's ``to_numpy`` imports pandas: 0.4 s of a short run's start)."""
+    import pyarrow as pa
+
+    t = col.type
+    kind = "f" if pa.types.is_floating(t) else "i" if pa.types.is_signed_integer(t) else "u"
+    dtype = np.dtype(f"{kind}{t.bit_width // 8}")
+    data = np.frombuffer(col.buffers()[1], dtype=dtype, count=len(col) + col.offset)
+    return data[col.offset :].copy()
+
+
 def iter_batches(pf, columns, path, batch_rows=1 << 20):
     """Yield dicts of float/int/bool numpy arrays, ``batch_rows`` rows at a time."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
     names = set(pf.schema_arrow.names)
     missing = [c for c in columns if c not in names]
@@ -162,12 +191,13 @@ def iter_batches(pf, columns, path, batch_rows=1 << 20):
             for name, col in zip(batch.schema.names, batch.columns, strict=True):
                 t = col.type
                 if pa.types.is_boolean(t):
-                    out[name] = col.to_numpy(zero_copy_only=False).astype(bool)
-                elif pa.types.is_integer(t) or pa.types.is_floating(t):
-                    arr = col.to_numpy(zero_copy_only=False)
-                    out[name] = (
-                        arr if pa.types.is_integer(t) and col.null_count == 0 else arr.astype(np.float64)
-                    )
+                    out[name] = _numpy(pc.cast(col, pa.uint8(), safe=False)).astype(bool)
+                elif pa.types.is_integer(t) and col.null_count == 0:
+                    out[name] = _numpy(col)
+                elif (pa.types.is_integer(t) or pa.types.is_floating(t)) and col.null_count == 0:
+                    out[name] = _numpy(pc.cast(col, pa.float64()))
+                elif pa.types.is_integer(t) or pa.types.is_floating(t):  # nulls read as NaN
+                    out[name] = col.to_numpy(zero_copy_only=False).astype(np.float64)
                 else:
                     raise FormatError(f"expected a numeric column; got {t}", path=path, column=name)
             yield out
