@@ -63,6 +63,7 @@ test: install fresh-cache
 bench: install bench-batch
 	$(BIN)/python benchmarks/run.py
 	$(BIN)/python benchmarks/ingest.py
+	$(BIN)/python benchmarks/process.py
 
 # magpipe batch with 1 and 2 dask workers on 4 logs of 10 s (wall time; also part of bench)
 bench-batch: install
