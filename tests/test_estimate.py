@@ -133,7 +133,7 @@ def test_linear_shortcut_gives_the_iterated_estimate(solver, dof, model_path, tm
 
 
 def test_glsdc_closed_form_counts_the_iterations_of_the_loop():
-    from magpipe.solvers.lstrack import glsdc_linear_iterations
+    from magpipe.solvers.ls_steps import glsdc_linear_iterations
 
     rng = np.random.default_rng(5)
     for _ in range(200):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from .base import Solver
-from .lstrack import CARRY_SIZE, MODE_GLSDC, ls_batch, ls_shift_carry
+from .ls_steps import MODE_GLSDC
+from .lstrack import CARRY_SIZE, ls_batch, ls_shift_carry
 
 
 class GLSDC(Solver):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from .base import Solver
-from .lstrack import CARRY_SIZE, MODE_GN, ls_batch, ls_shift_carry
+from .ls_steps import MODE_GN
+from .lstrack import CARRY_SIZE, ls_batch, ls_shift_carry
 
 
 class NLS(Solver):
