@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import InputError
 from .field.bspline import bspline3_weights, grid_cells
-from .io.log import Log, iter_log
+from .io.log import log_batches
 
 __all__ = [
     "SMOOTH_CANDIDATES",
@@ -43,11 +43,8 @@ _BATCH = 200_000
 
 
 def batches(source, batch_rows=_BATCH):
-    if isinstance(source, Log):
-        for i in range(0, len(source), batch_rows):
-            yield source.slice(slice(i, i + batch_rows))
-    else:
-        yield from iter_log(source, batch_rows)
+    """Log batches of a log in memory or a log file, 200k rows each (io.log.log_batches)."""
+    return log_batches(source, batch_rows)
 
 
 def ref_poses(lg, path):
