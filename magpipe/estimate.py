@@ -132,6 +132,11 @@ def _run(
 ):
     fingerprint = model.fingerprint()  # of the model as given, before noise or gap
     model, solver, settings, st, inv_var = _prepare(model, solver_name, settings, noise_v, gap_mm)
+    absolute = None
+    if settings.absolute:  # the first sample's fix over the mapped area: the start hint
+        from .absolute import start_from_first_sample
+
+        batches, absolute, _ = start_from_first_sample(batches, model, settings, st, inv_var)
     arrays = model.arrays()
     lay = model.layout
     carry = solver.init_carry(model, settings)
@@ -139,6 +144,7 @@ def _run(
     events = np.zeros(C.N_EVENTS, dtype=np.int64)
     screen = StuckScreen(lay.channels)
     gaps = _GapCount()
+    motion = _MotionCheck() if solver_name in ("ekf", "ukf") else None
     first_unc = None
     n = n_valid = 0
     pieces = None
@@ -160,6 +166,8 @@ def _run(
         if first_unc is None and events[C.E_UNCERTAIN]:
             k = np.flatnonzero(cols["flags"] & C.F_PERIOD_UNCERTAIN)
             first_unc = float(t[k[0]]) if k.size else None
+        if motion is not None:
+            motion.add(cols)
         n += len(t)
         n_valid += int(cols["valid"].sum())
         sink(cols)
@@ -170,6 +178,8 @@ def _run(
         pieces.close()
     sym = model.lattice()
     warnings = screen.warnings() + gaps.warnings()
+    if motion is not None:
+        warnings += motion.warnings(settings.accel_std_mm_s2)
     ev = dict(zip(EVENT_NAMES, map(int, events), strict=True))
     if ev["period_uncertain"]:
         warnings.append(
@@ -196,6 +206,7 @@ def _run(
         },
         "noise_v": dict(zip(lay.channels, map(float, model.noise_v), strict=True)),
         "layout": lay.to_dict(),
+        "absolute": absolute,
     }
     stats = {
         "samples": n,
@@ -210,7 +221,61 @@ def _run(
     }
     if pieces is not None:
         stats["pieces"] = pieces.to_dict()
+    if motion is not None:
+        stats["accel_p99_mm_s2"] = motion.p99
     return info, stats
+
+
+class _MotionCheck:
+    """The estimated motion's acceleration against the filters' process noise.
+
+    A constant-velocity filter told a fraction of the stage's acceleration lags on hard
+    moves, by about a dt^2 / 2 a step, and its gates, wide where the model is loose, can
+    pass such lagging fixes.  That matters where the lag exceeds the filter's own position
+    deviation (at 100 Hz and 2.7 g: 1.3 mm; at 10 kHz the same move lags 0.1 um).  The
+    acceleration comes from second differences of the valid output over 20 ms (at 10 kHz
+    the positions' noise would swamp one sample's): its 99th percentile, batch by batch,
+    the largest kept, with that batch's interval and median deviation.
+    """
+
+    BASE_S = 0.02
+    RATIO = 3.0  # warn above this many accel_std
+
+    def __init__(self):
+        self.p99 = 0.0
+        self.dt = 0.0
+        self.std = np.inf
+
+    def add(self, cols):
+        t, valid = cols["t_s"], cols["valid"]
+        if len(t) < 3:
+            return
+        dt = float(np.median(np.diff(t)))
+        h = max(1, int(round(self.BASE_S / dt))) if dt > 0.0 else 0
+        if not h or len(t) < 2 * h + 1:
+            return
+        c = slice(h, len(t) - h)
+        lo, hi = slice(0, len(t) - 2 * h), slice(2 * h, len(t))
+        tau = t[c] - t[lo]
+        ok = valid[lo] & valid[c] & valid[hi] & (np.abs((t[hi] - t[c]) - tau) < 0.1 * tau) & (tau > 0.0)
+        if not ok.any():
+            return
+        acc = [(cols[k][hi] - 2.0 * cols[k][c] + cols[k][lo])[ok] / tau[ok] ** 2 for k in ("x_mm", "y_mm")]
+        p99 = float(np.percentile(np.hypot(*acc), 99))
+        if p99 > self.p99:
+            self.p99, self.dt = p99, dt
+            self.std = float(np.median(np.hypot(cols["std_x_mm"][valid], cols["std_y_mm"][valid])))
+
+    def warnings(self, accel_std):
+        lag = 0.5 * self.p99 * self.dt**2
+        if not (self.p99 > self.RATIO * accel_std and lag > self.std):
+            return []
+        return [
+            f"the estimated motion accelerates at up to {self.p99:.3g} mm/s^2 (99th percentile), "
+            f"over {self.RATIO:g}x --accel-std {accel_std:g}: the filter lags by up to "
+            f"{lag:.2g} mm a sample (its deviation: {self.std:.2g} mm) and may pass fixes off "
+            f"by more than the noise; try --accel-std {self.p99 / 2.5:.2g}"
+        ]
 
 
 class _GapCount:
@@ -376,7 +441,7 @@ def estimate(
                 jobs,
             )
         writer.footer = {**info, "stats": stats, "caltable": None if cal is None else cal.describe(caltable)}
-    return EstimateResult(
+    result = EstimateResult(
         str(output),
         solver,
         stats["samples"],
@@ -387,3 +452,6 @@ def estimate(
         stats["warnings"],
         [] if model.lattice().is_pitch else [model.lattice().describe()],
     )
+    if info["absolute"]:
+        result.notes.insert(0, info["absolute"]["note"])
+    return result

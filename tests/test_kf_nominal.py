@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from magpipe.solvers.kf_nominal import ekf_nominal, ukf_nominal
+from magpipe.solvers.kf_nominal import deleted_z2, ekf_nominal, ukf_nominal
 from magpipe.solvers.kf_state import NX_MAX
 
 N_CH = 6
@@ -74,7 +74,7 @@ def test_ukf_nominal_equals_covariance_form(dof):
     ok, nis, ss, n_used, _ = ukf_nominal(
         x, p, nx, dof, lc, nu.copy(), sigma**2, np.ones(N_CH, bool), 1e9, 1e9, np.zeros(N_CH), syy, dy,
         np.zeros(N_CH, np.int64), np.zeros((N_CH, N_CH)), np.zeros(N_CH), np.zeros(N_CH),
-        np.zeros((NX_MAX, N_CH)), z, np.zeros((NX_MAX, 6)),
+        np.zeros((NX_MAX, N_CH)), z, np.zeros((NX_MAX, 6)), np.zeros((N_CH, N_CH)),
     )  # fmt: skip
     assert ok and n_used == N_CH
     np.testing.assert_allclose(x[:nx], x_ref, rtol=1e-9, atol=1e-12)
@@ -104,3 +104,57 @@ def test_nominal_updates_reject_outliers_and_leave_the_state():
     )  # fmt: skip
     assert not ok
     np.testing.assert_array_equal(p, p0)
+
+
+def _loo_z(s, nu):
+    """The leave-one-out innovations written out: channel c against the prediction
+    conditioned on the other channels, over its conditional deviation."""
+    z = np.empty(nu.size)
+    for c in range(nu.size):
+        o = np.delete(np.arange(nu.size), c)
+        mean = s[c, o] @ np.linalg.solve(s[np.ix_(o, o)], nu[o])
+        var = s[c, c] - s[c, o] @ np.linalg.solve(s[np.ix_(o, o)], s[o, c])
+        z[c] = (nu[c] - mean) / np.sqrt(var)
+    return z
+
+
+@pytest.mark.parametrize("dof", [2, 3])
+def test_a_spike_the_prior_spread_admits_is_caught_by_the_other_channels(dof):
+    """A wide prior (H P H^T >> R): a 50-sigma spike is under 8 sigma of S_cc, but the
+    other channels pin the pose; both nominal updates reject it, and deleted_z2 is the
+    leave-one-out innovation computed independently."""
+    x, p, nx, sigma, h, _ = _case(dof, 4)
+    p[:dof, :dof] *= 1e4  # the pose known to a few mm only
+    s = h @ p[:dof, :dof] @ h.T + np.diag(sigma**2)
+    rng = np.random.default_rng(9)
+    nu = h @ rng.multivariate_normal(np.zeros(dof), p[:dof, :dof]) + rng.normal(size=N_CH) * sigma
+    assert np.abs(_loo_z(s, nu)).max() < 8.0
+    nu[4] += 50 * sigma[4]
+    assert abs(nu[4]) / np.sqrt(s[4, 4]) < 8.0  # the prior's gate alone admits it
+    z = _loo_z(s, nu)
+    assert np.argmax(np.abs(z)) == 4 and abs(z[4]) > 8.0
+    lsu = np.linalg.cholesky(s)
+    white = np.linalg.solve(lsu, nu)
+    z2, best = deleted_z2(white, N_CH, lsu, 1 / np.diag(lsu), np.zeros(N_CH), np.zeros((N_CH, N_CH)))
+    assert best == 4 and z2 == pytest.approx(z[4] ** 2, rel=1e-9)
+    jac = np.zeros((N_CH, 3))
+    jac[:, :dof] = h
+    for spiked, want in ((nu, False), (nu - 50 * sigma[4] * np.eye(N_CH)[4], True)):
+        xe, pe = x.copy(), p.copy()
+        ok, *_ = ekf_nominal(
+            xe, pe, dof, nx, spiked.copy(), 1 / sigma**2, sigma**2, np.ones(N_CH, bool), 1e9, 8.0,
+            np.zeros(N_CH), jac, np.zeros((NX_MAX, 6)),
+        )  # fmt: skip
+        assert ok == want
+        xu, pu = x.copy(), p.copy()
+        lc = np.zeros((NX_MAX, NX_MAX))
+        lc[:nx, :nx] = np.linalg.cholesky(pu[:nx, :nx])
+        dy = np.zeros((NX_MAX, N_CH))
+        dy[:dof] = np.linalg.solve(lc[:dof, :dof], pu[:dof, :dof] @ h.T)
+        ok, *_ = ukf_nominal(
+            xu, pu, nx, dof, lc, spiked.copy(), sigma**2, np.ones(N_CH, bool), 1e9, 8.0, np.zeros(N_CH),
+            h @ pu[:dof, :dof] @ h.T, dy, np.zeros(N_CH, np.int64), np.zeros((N_CH, N_CH)), np.zeros(N_CH),
+            np.zeros(N_CH), np.zeros((NX_MAX, N_CH)), np.zeros(N_CH), np.zeros((NX_MAX, 6)),
+            np.zeros((N_CH, N_CH)),
+        )  # fmt: skip
+        assert ok == want

@@ -377,6 +377,7 @@ def test_plots_written(data, tmp_path):
 
 def test_inside_maps_dof3_theta_and_bound(data, tmp_path):
     from magpipe.flags import F_OUTSIDE_MAP
+
     src = pq.ParquetFile(data / "circle3.parquet")
     tab = src.read()
     flags = tab.column("flags").to_numpy().copy()

@@ -11,6 +11,7 @@ against the simulation's truth.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -172,11 +173,12 @@ def test_no_twin_on_either_pattern(pattern, solver, scenario, models, tmp_path):
     assert valid.mean() >= 0.98
     assert not np.any(flags & 16)  # nothing here the motion could not bridge
     if pattern == "crossed":
-        # the Fourier model's own error: 0.7 mm at worst on the clean circle; a spike must not
-        # pull the fix away from the motion (nls and glsdc test the prediction with one
-        # channel out: 1.05 -> 0.68 mm); the filters take a 14-sigma spike into an update
-        # whose innovation covariance admits it (0.96 / 1.06 mm); a twin would be 36 mm off
-        worst = 1.1 if scenario == "faults" and solver in ("ekf", "ukf") else 1.0
+        # the Fourier model's own error: 0.7 mm at worst on the clean circle, with channels
+        # 14 sigma off its stated noise in places, so a 14-sigma spike is no outlier by any
+        # one-sample test there; it must not pull the fix away from the motion (nls and glsdc
+        # test the prediction with one channel out: 1.05 -> 0.68 mm; the filters' fallback
+        # iterates, the UKF's too: 1.06 -> 0.96 mm); a twin would be 36 mm off
+        worst = 1.0
         assert e[valid].max() < worst, f"{e[valid].max():.3f} mm at sample {np.argmax(np.where(valid, e, 0))}"
     else:
         # the Fourier model alone is far from the superposed matrix (its magnets' errors: the
@@ -189,12 +191,23 @@ def test_no_twin_on_either_pattern(pattern, solver, scenario, models, tmp_path):
 
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_fast_sweeps_on_the_crossed_matrix(solver, models, tmp_path):
-    """0.4 pitch per sample at 100 Hz (2 m/s, 2.7 g): the count holds.  The filters are told
-    the stage's acceleration (their default process noise, 2000 mm/s^2, is 13x too small)."""
+    """0.4 pitch per sample at 100 Hz (2 m/s, 2.7 g): the count holds.  The filters'
+    default process noise (2000 mm/s^2) is 13x too small for this stage: estimate says so,
+    from the motion it estimated, with a value to try, and that value holds the count."""
     log = SD / "crossed_sweeps.parquet"
-    extra = ["--accel-std", 10000] if solver in ("ekf", "ukf") else []
     out = tmp_path / "t.parquet"
-    _run("estimate", log, "--model", models["crossed"], "--solver", solver, "--dof", 3, *extra, "-o", out)
+    args = ["estimate", log, "--model", models["crossed"], "--solver", solver, "--dof", 3, "-o", out]
+    said = _run(*args)
+    if solver in ("ekf", "ukf"):
+        m = re.search(r"accelerates at up to (\S+) mm/s\^2.*try --accel-std (\S+)", said)
+        assert m, said
+        lg = read_log(log)
+        truth = np.abs(np.diff(lg.reference["x_mm"], 2)).max() / 0.01**2  # 2.6e4 mm/s^2
+        assert 0.8 * truth < float(m.group(1)) < 1.25 * truth
+        said = _run(*args, "--accel-std", m.group(2))
+        assert "accelerates at up to" not in said
+    else:
+        assert "accelerates at up to" not in said  # the filters' setting only
     e, valid, flags, lg = _errors(out, log)
     assert np.abs(np.diff(lg.reference["x_mm"])).max() > 0.39 * P  # it is that fast
     assert valid.mean() >= 0.98
@@ -317,3 +330,43 @@ def test_field_maps_loaded_keep_the_twin_out(solver, field_model, tmp_path):
     assert e[valid].max() < 1.0
     inside = valid & ((flags & 8) == 0)
     assert np.sqrt(np.mean(e[inside] ** 2)) < 0.04  # the maps at work: ~19 um against ~105 um
+
+
+@pytest.fixture(scope="module")
+def auto_model(models):
+    """The crossed matrix's model as `fit --terms auto --harmonics auto` chooses it (h = 1-5,
+    7, 9: its even harmonics are the head's and magnets' errors, not a broken symmetry)."""
+    out = models["dir"] / "crossed_auto.json"
+    said = _run("fit", SD / "crossed_raster.parquet", "--terms", "auto", "--harmonics", "auto", "-o", out)
+    assert "readings repeat every (25.4, 25.4) mm" in said
+    return out
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_the_auto_model_keeps_the_twin_out_through_faults(solver, auto_model, tmp_path):
+    """The issue's other model: a hint 16 mm off (|dx| + |dy|), the dropout and the spikes."""
+    log = tmp_path / "faults.parquet"
+    _faults(SD / "crossed_circle.parquet", log)
+    lg = read_log(log)
+    out = tmp_path / "t.parquet"
+    x0, y0 = lg.reference["x_mm"][0] - 8.0, lg.reference["y_mm"][0] + 8.0
+    _run(
+        "estimate",
+        log,
+        "--model",
+        auto_model,
+        "--solver",
+        solver,
+        "--dof",
+        3,
+        "--start-x-mm",
+        x0,
+        "--start-y-mm",
+        y0,
+        "-o",
+        out,
+    )
+    e, valid, flags, _ = _errors(out, log)
+    assert valid.mean() >= 0.98
+    assert not np.any(flags & 16)
+    assert e[valid].max() < 1.0  # measured 0.64-0.90 mm; a twin would be 36 mm off

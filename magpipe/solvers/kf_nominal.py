@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["ekf_nominal", "forward_rows", "sym_downdate", "ukf_nominal", "ukf_residual_ss"]
+__all__ = ["deleted_z2", "ekf_nominal", "forward_rows", "sym_downdate", "ukf_nominal", "ukf_residual_ss"]
 
 
 @njit(cache=True)
@@ -43,7 +43,8 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
     """EKF update with all available channels at the model ``h0``, ``jac`` of the prediction.
 
     Accepted where the NIS is within ``gate`` per channel and every normalized
-    innovation within ``ogate`` (as kf_track's nominal hypothesis). Returns (accepted,
+    innovation, against the prediction and against the prediction with the other
+    channels (:func:`_loo_ok`), within ``ogate`` (as kf_track's nominal hypothesis). Returns (accepted,
     NIS, sum of squared posterior residuals linearized about the prediction, channels,
     covariance needs repair); ``q3`` (nx, 6) is scratch.
     """
@@ -127,6 +128,13 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
     e01 = 0.5 * rd * (c00 * i01 + c01 * i11 + c02 * i12 + c10 * i00 + c11 * i01 + c12 * i02)
     e02 = 0.5 * rd * (c00 * i02 + c01 * i12 + c02 * i22 + c20 * i00 + c21 * i01 + c22 * i02)
     e12 = 0.5 * rd * (c10 * i02 + c11 * i12 + c12 * i22 + c20 * i01 + c21 * i11 + c22 * i12)
+    # every normalized innovation's square is at most the NIS (Cauchy-Schwarz in S^-1): the
+    # channel tests can fail only where the NIS exceeds ogate^2
+    pp = (p00, p01, p02, p11, p12, p22)
+    if nis > og2 and not _loo_ok(
+        pp, (e00, e01, e02, e11, e12, e22), (d0, d1, d2), three, v, inv_var, avail, h0, jac, og2
+    ):
+        return False, nis, 0.0, nu, False
     # Q = P[:, pose] E and the step P[:, pose] y, from a copy of P's pose columns
     for r in range(nx):
         b0 = p[r, 0]
@@ -148,6 +156,82 @@ def ekf_nominal(x, p, dof, nx, v, inv_var, var, avail, gate, ogate, h0, jac, q3)
                 r -= jac[c, 2] * d2
             ss += r * r
     return True, nis, ss, nu, not _cov_ok(p, nx)
+
+
+@njit(cache=True, inline="always")
+def _loo_ok(pp, ee, dd, three, v, inv_var, avail, h0, jac, og2):
+    """Every channel within the gate against the prediction and the other channels: the
+    leave-one-out innovation (S^-1 nu)_c / sqrt((S^-1)_c c) = e_c / sqrt(R_c - H_c P+ H_c^T),
+    the posterior residual e_c over its own deviation (P+ = P - P E P, the pose block;
+    ``pp`` P's and ``ee`` E's upper triangles, row by row, ``dd`` the pose step).
+
+    A spike that the prior's spread S_cc admits (a 14-sigma spike passes an 8-sigma gate
+    where H P H^T dominates R) stands out here: the other channels pin the pose.
+    """
+    p00, p01, p02, p11, p12, p22 = pp
+    e00, e01, e02, e11, e12, e22 = ee
+    d0, d1, d2 = dd
+    # M = P E, P+ = P - M P (symmetric)
+    m00 = p00 * e00 + p01 * e01 + p02 * e02
+    m01 = p00 * e01 + p01 * e11 + p02 * e12
+    m02 = p00 * e02 + p01 * e12 + p02 * e22
+    m10 = p01 * e00 + p11 * e01 + p12 * e02
+    m11 = p01 * e01 + p11 * e11 + p12 * e12
+    m12 = p01 * e02 + p11 * e12 + p12 * e22
+    m20 = p02 * e00 + p12 * e01 + p22 * e02
+    m21 = p02 * e01 + p12 * e11 + p22 * e12
+    m22 = p02 * e02 + p12 * e12 + p22 * e22
+    q00 = p00 - (m00 * p00 + m01 * p01 + m02 * p02)
+    q01 = p01 - (m00 * p01 + m01 * p11 + m02 * p12)
+    q02 = p02 - (m00 * p02 + m01 * p12 + m02 * p22)
+    q11 = p11 - (m10 * p01 + m11 * p11 + m12 * p12)
+    q12 = p12 - (m10 * p02 + m11 * p12 + m12 * p22)
+    q22 = p22 - (m20 * p02 + m21 * p12 + m22 * p22)
+    for c in range(v.shape[0]):
+        if avail[c]:
+            a0 = jac[c, 0]
+            a1 = jac[c, 1]
+            a2 = jac[c, 2] if three else 0.0
+            e = v[c] - h0[c] - a0 * d0 - a1 * d1 - a2 * d2
+            h = (
+                a0 * (a0 * q00 + 2.0 * (a1 * q01 + a2 * q02))
+                + a1 * (a1 * q11 + 2.0 * a2 * q12)
+                + a2 * a2 * q22
+            )
+            den = 1.0 - inv_var[c] * h
+            if not den > 0.0 or inv_var[c] * e * e > og2 * den:
+                return False
+    return True
+
+
+@njit(cache=True)
+def deleted_z2(white, nu, lsu, dinv, z, linv):
+    """The largest squared leave-one-out innovation (S^-1 nu)_a^2 / (S^-1)_aa over the
+    channels ``a < nu`` of an innovation factored as L = chol S (``dinv`` 1 / L_aa,
+    ``white`` L^-1 nu), and its position: how far each channel lies from what the prior
+    and the other channels say.  ``z`` (nu,) gets S^-1 nu, ``linv`` (nu, nu) L^-1."""
+    for a in range(nu - 1, -1, -1):  # z = L^-T white
+        q = white[a]
+        for k in range(a + 1, nu):
+            q -= lsu[k, a] * z[k]
+        z[a] = q * dinv[a]
+    for j in range(nu):  # columns of L^-1
+        for i in range(j, nu):
+            q = 1.0 if i == j else 0.0
+            for k in range(j, i):
+                q -= lsu[i, k] * linv[k, j]
+            linv[i, j] = q * dinv[i]
+    best = 0
+    z2max = -1.0
+    for a in range(nu):
+        d = 0.0
+        for k in range(a, nu):
+            d += linv[k, a] * linv[k, a]
+        z2 = z[a] * z[a] / d
+        if z2 > z2max:
+            z2max = z2
+            best = a
+    return z2max, best
 
 
 @njit(cache=True)
@@ -202,7 +286,7 @@ def forward_rows(src, n_rows, nu, idx, lsu, dinv, white, kg, out):
 
 @njit(cache=True, error_model="numpy")
 def ukf_nominal(
-    x, p, nx, nm, lc, v, var, avail, gate, ogate, yhat, syy, dy, idx, lsu, dinv, white, kg, z, q3
+    x, p, nx, nm, lc, v, var, avail, gate, ogate, yhat, syy, dy, idx, lsu, dinv, white, kg, z, q3, su
 ):
     """UKF update with all available channels from the sigma points' ``yhat``, ``syy`` and
     the cross-covariance in factored form ``Pxy = lc[:, :nm] dy[:nm]``.
@@ -212,7 +296,7 @@ def ukf_nominal(
     ``x += lc_m (E^T L^-1 nu)`` and ``P -= lc_m (E^T E) lc_m^T``, nm columns of solves
     instead of nx.  Accepted as :func:`ekf_nominal`.  Returns (accepted, NIS, sum of
     squared posterior residuals r = R S^-1 nu, channels, False); the work arrays are
-    overwritten (``q3`` (nx, 6) scratch).
+    overwritten (``q3`` (nx, 6) and ``su`` (C, C) scratch).
     """
     n_ch = v.shape[0]
     nu = 0
@@ -252,7 +336,7 @@ def ukf_nominal(
         q *= dinv[a]
         white[a] = q
         nis += q * q
-    if zfail or not nis <= gate * nu:
+    if zfail or not nis <= gate * nu or (nis > og2 and deleted_z2(white, nu, lsu, dinv, z, su)[0] > og2):
         return False, nis, 0.0, nu, False
     # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white (in z), G = E^T E (in q3[:nm, 3:])
     forward_rows(dy, nm, nu, idx, lsu, dinv, white, kg, z)

@@ -187,7 +187,7 @@ def _nominal(mode, v, m, k, w):
         ukf_moments(x, k.dof, 0, k.nx, k.wts, True, m[3], w)
         return ukf_nominal(
             x, p, k.nx, k.dof, w.lc, v, w.var, w.avail, k.gate, k.ogate, w.yhat, w.syy, w.pxy,
-            w.idx, w.lsu, w.dinv, w.white, w.kg, w.zbuf, w.q3,
+            w.idx, w.lsu, w.dinv, w.white, w.kg, w.zbuf, w.q3, w.su,
         )  # fmt: skip
     w.pose3[0] = x[0]
     w.pose3[1] = x[1]
@@ -215,12 +215,14 @@ def _copy_state(xs, ps, xd, pd, nx):
             pd[r, c] = ps[r, c]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _hypotheses(mode, v, dt, n_avail, n_keep, nis_fast, m, mx, my, st, k, w):
     """The local update's hypotheses in turn: nominal (with gains; without, tried already by
     :func:`_nominal`), outlier channels (dropped, worst first), a maneuver (all channels,
-    velocity prior added).  The EKF iterates the latter two (Gauss-Newton on the posterior,
-    an iterated EKF): a maneuver moves the pose by more than one linearization holds.
+    velocity prior added).  Both filters iterate the latter two on the EKF's linearization
+    (Gauss-Newton on the posterior, an iterated EKF): a maneuver moves the pose by more
+    than one linearization holds, and after a spike the prior is off by more than one
+    pass of the UKF's sigma points undoes.  Not inlined: rare, and the loop stays small.
 
     Returns (accepted, NIS, sum r^2 of the posterior or -1, channels, passes); where none
     is accepted the prediction is restored.
@@ -248,19 +250,20 @@ def _hypotheses(mode, v, dt, n_avail, n_keep, nis_fast, m, mx, my, st, k, w):
         for r in range(nx):
             for c in range(nx):
                 w.pm[r, c] = p[r, c]
-        n_lin = MAX_IEKF if hyp > 0 and mode == MODE_EKF else 1
+        hmode = mode if hyp == 0 else MODE_EKF
+        n_lin = MAX_IEKF if hyp > 0 else 1
         zmax = np.inf
         for it in range(n_lin):
             if it > 0:
                 _copy_state(w.x0, w.pm, x, p, nx)
-            _moments(mode, m, mx, my, st, k, w)
+            _moments(hmode, m, mx, my, st, k, w)
             n_min = n_keep if hyp == 1 and it == 0 else n_ch
             nu, nis, zmax = innovation(v, n_use, n_min, k.gate, k.ogate, w)
             iters += 1
             if hyp == 0:
                 nis0 = nis
             n_use = nu
-            apply_gain(mode, x, p, nx, k.nm, nu, w)
+            apply_gain(hmode, x, p, nx, k.nm, nu, w)
             step = 0.0
             for q in range(k.nm):
                 step = max(step, abs(x[q] - w.xl[q]))

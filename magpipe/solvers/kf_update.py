@@ -13,36 +13,25 @@ from numba import njit
 
 from . import common as C
 from .ekf import measure
-from .kf_nominal import forward_rows, sym_downdate, ukf_residual_ss
+from .kf_nominal import deleted_z2, forward_rows, sym_downdate, ukf_residual_ss
 from .kf_state import MODE_UKF
 from .linalg import chol_psd, chol_solve, repair_cov
 
 __all__ = ["apply_gain", "innovation", "linear_posterior_ss", "pose_measurement", "posterior"]
 
 
-@njit(cache=True)
-def _worst(v, inv_var, use, yhat, syy):
-    """The largest normalized innovation |nu_c| / sqrt(S_cc) over used channels, and its channel."""
-    worst = -1
-    zmax = 0.0
-    for c in range(v.shape[0]):
-        if use[c]:
-            z = abs(v[c] - yhat[c]) / np.sqrt(syy[c, c] + 1.0 / inv_var[c])
-            if z > zmax or worst < 0:
-                zmax = z
-                worst = c
-    return zmax, worst
-
-
 @njit(cache=True, inline="always")
 def innovation(v, n_use, n_min, gate, ogate, w):
     """Factor S and whiten the innovation; drop channels (worst first) while it fails the gates.
 
-    The gates: NIS over ``gate`` times the channels, or a normalized innovation over
-    ``ogate``; channels are dropped down to ``n_min`` at most.  Returns (channels used,
-    NIS, largest normalized innovation left); ``idx[:nu]`` lists the channels, ``lsu``
-    holds L = chol S and ``dinv`` its reciprocal diagonal, ``white`` L^-1 nu (all in ``w``,
-    against ``w.yhat``, ``w.syy``).
+    The gates: NIS over ``gate`` times the channels, or a channel's innovation over
+    ``ogate`` times its deviation, against the prediction (S_cc) or against the prediction
+    with the other channels (the leave-one-out innovation, :func:`kf_nominal.deleted_z2`:
+    a spike the prior's spread admits stands out there, and it names the channel to
+    drop); channels are dropped down to ``n_min`` at most.  Returns (channels used, NIS,
+    largest normalized innovation left); ``idx[:nu]`` lists the channels, ``lsu`` holds
+    L = chol S and ``dinv`` its reciprocal diagonal, ``white`` L^-1 nu (all in ``w``,
+    against ``w.yhat``, ``w.syy``; ``su`` and ``zbuf`` are overwritten).
     """
     inv_var = w.inv_var
     use = w.use
@@ -54,12 +43,14 @@ def innovation(v, n_use, n_min, gate, ogate, w):
     dinv = w.dinv
     white = w.white
     while True:
-        zmax, worst = _worst(v, inv_var, use, yhat, syy)
         nu = 0
+        z2prior = 0.0
         for c in range(v.shape[0]):
             if use[c]:
                 idx[nu] = c
                 nu += 1
+                q = v[c] - yhat[c]
+                z2prior = max(z2prior, q * q / (syy[c, c] + 1.0 / inv_var[c]))
         for a in range(nu):
             ca = idx[a]
             for b in range(nu):
@@ -76,9 +67,16 @@ def innovation(v, n_use, n_min, gate, ogate, w):
             q *= dinv[a]
             white[a] = q
             nis += q * q
+        # a channel's squared normalized innovation, either kind, is at most the NIS: the
+        # leave-one-out test (and the channel to drop) is needed only where a gate may fail
+        z2 = 0.0
+        worst = 0
+        if nis > ogate * ogate or nis > gate * nu:
+            z2, worst = deleted_z2(white, nu, lsu, dinv, w.zbuf, su)
+        zmax = np.sqrt(max(z2, z2prior))
         if (nis <= gate * nu and zmax <= ogate) or n_use <= n_min:
             return nu, nis, zmax
-        use[worst] = False
+        use[idx[worst]] = False
         n_use -= 1
 
 
