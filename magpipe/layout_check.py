@@ -42,8 +42,11 @@ class LayoutCheckResult:
     notes: list = field(default_factory=list)
     plots: list = field(default_factory=list)
     maps: dict = field(default_factory=dict, repr=False)  # arrays behind the plot
+    uniqueness: dict | None = None  # over the model's field maps (magpipe.absolute), if any
 
     def to_dict(self):
+        from .absolute import uniqueness_json
+
         return {
             "layout": self.layout,
             "dof": self.dof,
@@ -51,6 +54,7 @@ class LayoutCheckResult:
             "bound": self.bound,
             "worst_pose": self.worst_pose,
             "ambiguity": self.ambiguity,
+            "uniqueness": uniqueness_json(self.uniqueness),
             "notes": self.notes,
         }
 
@@ -103,6 +107,10 @@ class LayoutCheckResult:
                 f"ambiguity: none within {a['threshold_sigma']:g} sigma"
                 + (f"; nearest look-alike pair {near}" if pair else "")
             )
+        if self.uniqueness is not None:
+            from .absolute import describe_uniqueness
+
+            lines.append(describe_uniqueness(self.uniqueness))
         lines += [f"note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -307,7 +315,17 @@ def _directions(dof, n=48):
 
 
 def layout_check(
-    layout, model, *, dof=2, grid=24, theta_range_deg=16.0, n_theta=5, sigmas=3.0, field_from=None, plots=None
+    layout,
+    model,
+    *,
+    dof=2,
+    grid=24,
+    theta_range_deg=16.0,
+    n_theta=5,
+    sigmas=3.0,
+    field_from=None,
+    plots=None,
+    uniqueness_per_pitch=6,
 ):
     """Cramer-Rao bound and ambiguity of ``layout`` over one pitch; a :class:`LayoutCheckResult`.
 
@@ -321,6 +339,10 @@ def layout_check(
     sigmas : readings closer than this (noise-weighted norm) are ambiguous
     field_from : model sensor whose field sensors unknown to the model borrow
     plots : folder for ``bound_map.png`` (created if missing), or None
+    uniqueness_per_pitch : where the model has field maps and the layout is the model's own,
+        the poses a pitch across at which the margin to the nearest look-alike over the
+        mapped area is found (:func:`magpipe.absolute.uniqueness`: how unique each pose is
+        for ``estimate --absolute``)
     """
     from .crlb import crlb_std
     from .field.model import load_model
@@ -335,7 +357,8 @@ def layout_check(
     if dof == 3 and not (0 <= theta_range_deg < 90 and n_theta >= 1):
         raise InputError(f"theta range must be 0..90 deg; got {theta_range_deg}")
     lay = load_layout(layout)
-    m, notes = model_for_layout(load_model(model), lay, field_from)
+    full = load_model(model)
+    m, notes = model_for_layout(full, lay, field_from)
     pitch = lay.pitch_mm
     th_lim = float(np.deg2rad(theta_range_deg)) if dof == 3 else 0.0
     n_th = (n_theta if n_theta % 2 else n_theta + 1) if dof == 3 and th_lim > 0 else 1
@@ -421,11 +444,29 @@ def layout_check(
             "ambiguous": amb,
         },
     )
+    if full.residual_map is not None:
+        if _same_sensors(full.layout, lay):
+            from .absolute import uniqueness
+
+            res.uniqueness = uniqueness(full, dof, theta_range_rad=th_lim, per_pitch=uniqueness_per_pitch)
+            if res.uniqueness is None:
+                notes.append("no pose puts every sensor inside its field map: no uniqueness to judge")
+        else:
+            notes.append("the model's field maps hold for its own layout: no uniqueness over them")
     if plots is not None:
         from .plots import write_bound_map
 
         res.plots = [write_bound_map(plots, res)]
     return res
+
+
+def _same_sensors(a, b):
+    """True where two layouts put the same sensors at the same places on the same array."""
+    key = [(s.id, round(s.x_mm, 9), round(s.y_mm, 9), tuple(s.axes)) for s in a.sensors]
+    return (
+        key == [(s.id, round(s.x_mm, 9), round(s.y_mm, 9), tuple(s.axes)) for s in b.sensors]
+        and abs(a.pitch_mm - b.pitch_mm) < 1e-9
+    )
 
 
 def _pdict(p):

@@ -31,6 +31,17 @@ _OPTIONS = {
         None,
         "ekf/ukf: field amplitudes A, B as states (the patent's formulation).",
     ),
+    "absolute": (
+        "--absolute",
+        None,
+        "Acquire the first sample over the whole area of the model's field maps, with no hint "
+        "(the magnets' fingerprint tells pitches and twins apart).",
+    ),
+    "absolute_margin": (
+        "--absolute-margin",
+        POSITIVE,
+        "--absolute: refuse where the runner-up fits within this many sigma.",
+    ),
     "huber": ("--huber", Real(0), "nls/glsdc: Huber threshold in sigmas for a robust loss (0: off)."),
 }
 
@@ -58,9 +69,13 @@ def solver_options(f):
 
     @functools.wraps(f)
     def command(*args, **kwargs):
+        from ..errors import InputError
         from ..solvers.base import SolverSettings
 
-        settings = SolverSettings(**{name: kwargs.pop(name) for name in _OPTIONS})
+        try:
+            settings = SolverSettings(**{name: kwargs.pop(name) for name in _OPTIONS})
+        except InputError as exc:  # options that do not go together (--absolute with a hint)
+            raise click.UsageError(str(exc)) from None
         return f(*args, settings=settings, **kwargs)
 
     command.__click_params__ = [*getattr(f, "__click_params__", []), LazyOptions(_build)]

@@ -49,6 +49,10 @@ class SolverSettings:
     estimate_amplitude : ekf/ukf: field amplitudes A, B as states (the patent's formulation)
     amp_std : random-walk std of the amplitude states per sample (relative)
     lost_samples : consecutive failed samples that count as lost lock (ekf, ukf)
+    absolute : acquire the first sample over the whole area of the model's field maps, with
+        no hint (:mod:`magpipe.absolute`): the magnets' fingerprint tells pitches and twins
+        apart; refused where the margin to the runner-up is under ``absolute_margin`` sigma
+    absolute_margin : the least margin (sigma) to the runner-up an absolute fix must have
     linear_shortcut : nls/glsdc: where a step is so small that the model is linear over it
         (its error below ``tol_mm``), finish on the linearized model instead of evaluating
         the model again (nls: the same poses; glsdc: the same within ``tol_mm`` except where
@@ -81,6 +85,8 @@ class SolverSettings:
     amp_std: float = 1e-4
     lost_samples: int = 5
     linear_shortcut: bool = True
+    absolute: bool = False
+    absolute_margin: float = 4.0
 
     def __post_init__(self):
         if self.dof not in (2, 3):
@@ -89,6 +95,8 @@ class SolverSettings:
             raise InputError(f"alpha must be in (0, 1]; got {self.alpha}")
         if self.max_iter < 1:
             raise InputError(f"max_iter must be at least 1; got {self.max_iter}")
+        if self.absolute and (self.start_x_mm is not None or self.start_y_mm is not None):
+            raise InputError("absolute acquisition searches the whole mapped area: it takes no start hint")
 
     def as_array(self, layout, lattice_mm=None):
         """The settings as the kernels' float64 array (indices ``common.S_*``).
