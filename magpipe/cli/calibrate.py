@@ -124,6 +124,12 @@ def calibrate(
     if kind == "field" and traj is not None:
         say(f"note: --kind field fits the maps at the reference poses; {traj} is not used")
     say(res.summary())
+    if kind == "field":  # how unique each pose of the maps is (estimate --absolute)
+        from ..absolute import report_to_calibration
+
+        line = report_to_calibration(res)
+        if line:
+            say(line)
 
 
 @command("apply-cal")
