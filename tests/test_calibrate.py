@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import magpipe.calibrate as cal_mod
+import magpipe.lut_build as lut_build_mod
 from magpipe.calibrate import apply_cal, build_lut, calibrate
 from magpipe.caltable import F_OUTSIDE_TABLE, CalTable, load_caltable
 from magpipe.crlb import crlb_std, rms_bound
@@ -173,7 +173,7 @@ def _hand_made(n=4000, seed=0, dof=2, fingerprint="f" * 16):
 
 def test_cell_statistics_match_a_direct_computation(monkeypatch):
     tr, log = _hand_made(dof=3)
-    monkeypatch.setattr(cal_mod, "_BATCH", 333)  # several batches: merged statistics, joins
+    monkeypatch.setattr(lut_build_mod, "BATCH_ROWS", 333)  # several batches: merged statistics, joins
     tab = build_lut(tr, log, cell_mm=2.0, min_count=3)
     assert tab.shape == (5, 3)
     assert np.allclose(tab.origin_mm, [0.0, 0.0])

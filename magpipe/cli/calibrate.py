@@ -24,7 +24,9 @@ def _map_step(ctx, param, value):
 @command()
 @click.argument("traj", required=False, type=FILE)
 @file_option(
-    "--reference", required=True, help="The log (with reference columns) the trajectory was estimated from."
+    "--reference",
+    default=None,
+    help="The log (with reference columns) the trajectory was estimated from (not with --surface maps).",
 )
 @choice_option(
     "--kind",
@@ -54,12 +56,32 @@ def _map_step(ctx, param, value):
 )
 @choice_option(
     "--surface",
-    ["cells", "spline"],
+    ["cells", "spline", "maps"],
     "lut: each cell holds its samples' mean error (cells), or a smoothing cubic B-spline "
     "over all samples, knots one cell apart, at the cell centres (spline: fills between "
-    "a run's passes).",
+    "a run's passes), or the --model's error on the readings of field maps (maps: needs "
+    "--maps, no run; a cell a quarter of the gap or less).",
 )
-@file_option("--model", "model_path", default=None, help="field: the model JSON to add residual maps to.")
+@file_option(
+    "--model",
+    "model_path",
+    default=None,
+    help="field: the model JSON to add residual maps to; lut --surface maps: the model the runs "
+    "are estimated with.",
+)
+@file_option(
+    "--maps",
+    "maps_path",
+    default=None,
+    help="lut --surface maps: a model with field maps (calibrate --kind field) to compute the table from.",
+)
+@click.option(
+    "--dof",
+    type=click.IntRange(2, 3),
+    default=2,
+    show_default=True,
+    help="lut --surface maps: the runs' degrees of freedom.",
+)
 @click.option(
     "--map-step-mm",
     default="auto",
@@ -86,6 +108,8 @@ def calibrate(
     outside,
     surface,
     model_path,
+    maps_path,
+    dof,
     map_step_mm,
     smooth,
     output,
@@ -95,10 +119,29 @@ def calibrate(
     \b
     lut:   magpipe calibrate TRAJ.parquet --reference LOG.parquet -o CAL.parquet
     field: magpipe calibrate --reference LOG.parquet --kind field --model M.json -o M2.json
+    maps:  magpipe calibrate --surface maps --maps M2.json --model M.json --cell-mm 0.25 -o CAL.parquet
     """
     from ..atomic import check_outputs
     from ..calibrate import calibrate as run
 
+    if surface == "maps":
+        if kind != "lut" or maps_path is None or model_path is None:
+            raise click.UsageError(
+                "calibrate --surface maps makes a table (--kind lut) from --maps and --model"
+            )
+        if traj is not None or reference is not None:
+            raise click.UsageError("calibrate --surface maps takes no run: the maps are its data")
+        from ..calibrate import calibrate_from_maps
+
+        check_outputs({output: ".parquet"})
+        say(
+            calibrate_from_maps(
+                maps_path, model_path, output, cell_mm=cell_mm, dof=dof, fill=fill, outside=outside
+            ).summary()
+        )
+        return
+    if reference is None:
+        raise click.UsageError("calibrate needs --reference, the log with reference positions")
     if kind == "lut" and traj is None:
         raise click.UsageError(
             "calibrate --kind lut needs TRAJ, the trajectory estimated from the reference log"
