@@ -9,6 +9,8 @@ global acquisition (a warm start can slide into a local minimum millimetres away
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
@@ -60,32 +62,55 @@ def ls_shift_carry(carry, dx_mm, dy_mm):
         carry[k + 1] += dy_mm
 
 
+class LsWork(NamedTuple):
+    """Work arrays of :func:`ls_track`, per sample (float64 unless said; scratch)."""
+
+    use: np.ndarray  # (C,) bool, channels used
+    h: np.ndarray  # (C,) the model's readings
+    jac: np.ndarray  # (C, 3) their Jacobian
+    outside: np.ndarray  # (S,) int64, sensors outside the residual map
+    ws: tuple  # the field kernels' workspace (magpipe.solvers.common.workspace)
+    step: np.ndarray  # (3,) Gauss-Newton scratch: the step
+    trial: np.ndarray  # (3,) the trial pose
+    g: np.ndarray  # (3,) the gradient
+    g1: np.ndarray  # (3,) the gradient at the trial
+    a: np.ndarray  # (3, 3) the normal matrix
+    a1: np.ndarray  # (3, 3) the normal matrix at the trial
+    ones: np.ndarray  # (C,) unit weights
+    v: np.ndarray  # (C,) the sample's readings
+    pose: np.ndarray  # (3,) the pose solved
+    pred: np.ndarray  # (3,) the motion's prediction
+    alt: np.ndarray  # (3,) an alternative fix
+    diag: np.ndarray  # (3,) the inverse normal matrix's diagonal
+    iv: np.ndarray  # (C,) inverse variances of the sample
+
+
 @njit(cache=True)
 def ls_work(n_ch, n_s, hmax):
-    """The work arrays :func:`ls_track` uses per sample, allocated by its caller.
+    """The work set of :func:`ls_track`, allocated by its caller.
 
     ls_track takes borrowed views of them (:mod:`magpipe.solvers.borrow`): no reference
-    counting per call, which is safe because the caller holds the tuple for the call.
+    counting per call, which is safe because the caller holds the set for the call.
     """
-    return (
-        np.zeros(n_ch, dtype=np.bool_),  # use
-        np.zeros(n_ch),  # h
-        np.zeros((n_ch, 3)),  # jac
-        np.zeros(n_s, dtype=np.int64),  # outside
-        workspace(n_s, hmax),  # ws
-        np.zeros(3),  # sc_step
-        np.zeros(3),  # sc_trial
-        np.zeros(3),  # sc_g
-        np.zeros(3),  # sc_g1
-        np.zeros((3, 3)),  # sc_a
-        np.zeros((3, 3)),  # sc_a1
-        np.ones(n_ch),  # ones
-        np.zeros(n_ch),  # v
-        np.zeros(3),  # pose
-        np.zeros(3),  # pred
-        np.zeros(3),  # alt
-        np.zeros(3),  # diag
-        np.zeros(n_ch),  # iv
+    return LsWork(
+        np.zeros(n_ch, dtype=np.bool_),
+        np.zeros(n_ch),
+        np.zeros((n_ch, 3)),
+        np.zeros(n_s, dtype=np.int64),
+        workspace(n_s, hmax),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros((3, 3)),
+        np.zeros((3, 3)),
+        np.ones(n_ch),
+        np.zeros(n_ch),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(3),
+        np.zeros(n_ch),
     )
 
 
@@ -99,7 +124,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
     # borrowed views (no reference counts per call): the caller holds m and work
     m = borrow_model(m)
     has_out_noise = has_outside_noise(st, m)
-    iv = borrow(work[17])
+    iv = borrow(work.iv)
     for c in range(iv.shape[0]):
         iv[c] = inv_var_in[c]
     inv_var = iv
@@ -108,24 +133,24 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
     gate = st[C.S_RES_GATE]
     outlier_gate = st[C.S_OUTLIER_GATE]
     min_ch = int(st[C.S_MIN_CHANNELS])
-    use = borrow(work[0])
-    h = borrow(work[1])
-    jac = borrow(work[2])
-    outside = borrow(work[3])
-    ws = borrow(work[4])
-    sc_step = borrow(work[5])
-    sc_trial = borrow(work[6])
-    sc_g = borrow(work[7])
-    sc_g1 = borrow(work[8])
-    sc_a = borrow(work[9])
-    sc_a1 = borrow(work[10])
-    ones = borrow(work[11])
-    v = borrow(work[12])
-    pose = borrow(work[13])
+    use = borrow(work.use)
+    h = borrow(work.h)
+    jac = borrow(work.jac)
+    outside = borrow(work.outside)
+    ws = borrow(work.ws)
+    sc_step = borrow(work.step)
+    sc_trial = borrow(work.trial)
+    sc_g = borrow(work.g)
+    sc_g1 = borrow(work.g1)
+    sc_a = borrow(work.a)
+    sc_a1 = borrow(work.a1)
+    ones = borrow(work.ones)
+    v = borrow(work.v)
+    pose = borrow(work.pose)
     sc = (sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1)
-    pred = borrow(work[14])
-    alt = borrow(work[15])
-    diag = borrow(work[16])
+    pred = borrow(work.pred)
+    alt = borrow(work.alt)
+    diag = borrow(work.diag)
     for i in range(n):
         for c in range(n_ch):  # a copy, not a view: a view costs a reference count
             v[c] = readings[i, c]
