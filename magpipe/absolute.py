@@ -369,6 +369,8 @@ def uniqueness(
     gy = np.arange(box[2] + step / 2, box[3], step)
     poses = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
     poses = np.column_stack([poses, np.full(len(poses), theta_rad)])
+    if not len(poses):
+        return None
     h, _ = model.predict(poses[:, 0], poses[:, 1], poses[:, 2])
     margins = np.empty(len(poses))
     partner = np.full((len(poses), 3), np.nan)
@@ -422,6 +424,11 @@ def describe_uniqueness(u):
     ms = u["margin_sigma"]
     a = u["area_mm"]
     lu = u["least_unique"]
+    if ms["min"] is None:
+        return (
+            f"uniqueness (estimate --absolute): {u['poses_checked']} poses, no look-alike of any "
+            "inside the maps"
+        )
     line = (
         f"uniqueness (estimate --absolute): {u['poses_checked']} poses over x "
         f"{a['x'][0]:.1f}..{a['x'][1]:.1f}, "
