@@ -15,10 +15,12 @@ sample with no hint:
    (maps included); fixes that leave the maps are dropped.
 3. **Decision**: the best chi-square wins; the **margin** is the distance to the best fix
    farther than pitch/20 (another cell, a twin, any other minimum) in sigma,
-   ``sqrt(chi2_runner_up - chi2_best)``: with Gaussian noise the runner-up wins with
-   probability about ``Phi(-margin / 2)``.  Below ``absolute_margin`` sigma (default 5: a
-   chance under 1 % that noise swaps them) or where the best fit is worse than the
-   solvers' residual gate, the run is refused: the readings do not tell where it starts.
+   ``sqrt(chi2_runner_up - chi2_best)``: given the readings, the runner-up is
+   ``exp(-margin^2 / 2)`` as likely as the winner.  A fix must fit within :data:`FIT_GATE`
+   chi-square a degree of freedom; where it does not, the search runs again with each
+   channel left out (:func:`robust_search`).  Under ``absolute_margin`` sigma (default 4:
+   odds of e^8, about 3000 : 1) or over the gate the run is refused: the readings do not
+   tell where it starts (:func:`acquire`).
 
 The fix becomes the solvers' start hint (their own acquisition then folds onto it, and
 they track on as usual; re-acquisition after lost lock stays local, about the motion's
