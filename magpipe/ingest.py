@@ -334,16 +334,20 @@ def _plan(src, layout, explicit, time_col):
                 path=src.label,
             )
 
+    def mapped(name):  # the column --map NAME=... names: it must exist
+        col = _find(explicit[name], names)
+        if col is None:
+            raise InputError(
+                f"no {noun[:-1]} {explicit[name]} (from --map {name}={explicit[name]}); {listing}",
+                path=src.label,
+                column=explicit[name],
+            )
+        return col
+
     channels = []
     for ch in layout.channels:
         if ch in explicit:
-            col = _find(explicit[ch], names)
-            if col is None:
-                raise InputError(
-                    f"no {noun[:-1]} {explicit[ch]} (from --map {ch}={explicit[ch]}); {listing}",
-                    path=src.label,
-                    column=explicit[ch],
-                )
+            col = mapped(ch)
         else:
             col = _find(ch, names)
             if col is None:
@@ -358,14 +362,7 @@ def _plan(src, layout, explicit, time_col):
     reference = {}
     for ref in REFERENCE:
         if ref in explicit:
-            col = _find(explicit[ref], names)
-            if col is None:
-                raise InputError(
-                    f"no {noun[:-1]} {explicit[ref]} (from --map {ref}={explicit[ref]}); {listing}",
-                    path=src.label,
-                    column=explicit[ref],
-                )
-            reference[ref] = col
+            reference[ref] = mapped(ref)
         else:
             col = _find(ref, names)
             if col is not None and col not in channels and col != time:
