@@ -59,7 +59,33 @@ def precompile(progress=None):
             if progress is not None:
                 progress(i, len(runs), f"{solver} {basis} " + " ".join(f"{k}={v}" for k, v in kw.items()))
             estimate(run, models[basis], tmp / "out.parquet", solver, SolverSettings(**kw))
+        _absolute(models)
     return len(runs)
+
+
+def _absolute(models):
+    """``estimate --absolute``'s refinement kernel, for each basis: a model without maps has
+    the same argument types as one with them (maps are arrays of size 0)."""
+    import numpy as np
+
+    from .absolute import _refine
+    from .field.model import load_model
+
+    for path in models.values():
+        m = load_model(path)
+        n_ch = len(m.channels)
+        starts = np.zeros((1, 3))
+        for dof in (2, 3):
+            _refine(
+                np.zeros(n_ch),
+                np.ones(n_ch),
+                np.ones(n_ch, bool),
+                starts,
+                dof,
+                m.arrays(),
+                np.empty((1, 3)),
+                np.empty(1),
+            )
 
 
 def main():
