@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+from .base import Solver
 from .ls_steps import MODE_GLSDC
-from .lstrack import LsSolver
+from .lstrack import CARRY_SIZE, ls_batch, ls_shift_carry
 
 
-class GLSDC(LsSolver):
+class GLSDC(Solver):
     name = "glsdc"
     description = "Gaussian least-squares differential correction with scale alpha (Kawato-Kim)"
-    mode = MODE_GLSDC
+    carry_size = CARRY_SIZE
+    shift_carry = staticmethod(ls_shift_carry)
+
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+        return ls_batch(
+            MODE_GLSDC, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
+        )

@@ -26,15 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = [
-    "deleted_z2",
-    "ekf_nominal",
-    "forward_rows",
-    "sym_downdate",
-    "ukf_nominal",
-    "ukf_residual_ss",
-    "whiten",
-]
+__all__ = ["deleted_z2", "ekf_nominal", "forward_rows", "sym_downdate", "ukf_nominal", "ukf_residual_ss"]
 
 
 @njit(cache=True)
@@ -212,21 +204,6 @@ def _loo_ok(pp, ee, dd, three, v, inv_var, avail, h0, jac, og2):
     return True
 
 
-@njit(cache=True, inline="always")
-def whiten(v, yhat, idx, nu, lsu, dinv, white):
-    """``white`` = L^-1 nu over the channels ``idx[:nu]`` (nu = v - yhat; L = chol S, ``dinv``
-    its reciprocal diagonal): forward substitution.  Returns the NIS, |white|^2."""
-    nis = 0.0
-    for a in range(nu):
-        q = v[idx[a]] - yhat[idx[a]]
-        for k in range(a):
-            q -= lsu[a, k] * white[k]
-        q *= dinv[a]
-        white[a] = q
-        nis += q * q
-    return nis
-
-
 @njit(cache=True)
 def deleted_z2(white, nu, lsu, dinv, z, linv):
     """The largest squared leave-one-out innovation (S^-1 nu)_a^2 / (S^-1)_aa over the
@@ -351,7 +328,14 @@ def ukf_nominal(
                 dinv[a] = 1.0 / d
             else:
                 lsu[a, b] = s * dinv[b]
-    nis = whiten(v, yhat, idx, nu, lsu, dinv, white)
+    nis = 0.0
+    for a in range(nu):  # white = L^-1 nu
+        q = v[idx[a]] - yhat[idx[a]]
+        for k in range(a):
+            q -= lsu[a, k] * white[k]
+        q *= dinv[a]
+        white[a] = q
+        nis += q * q
     if zfail or not nis <= gate * nu or (nis > og2 and deleted_z2(white, nu, lsu, dinv, z, su)[0] > og2):
         return False, nis, 0.0, nu, False
     # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white (in z), G = E^T E (in q3[:nm, 3:])

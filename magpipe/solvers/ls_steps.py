@@ -119,11 +119,9 @@ def glsdc_refine(
 
 
 @njit(cache=True, inline="always")
-def refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, sc):
-    """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; ``sc`` the work
-    arrays (step, trial, g, g1, a, a1) from :func:`ls_work` or
-    :func:`magpipe.solvers.common.ws_scratch`."""
-    step, trial, g, g1, a, a1 = sc
+def refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, step, trial, g, g1, a, a1):
+    """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; work arrays
+    ``step`` .. ``a1`` from :func:`ls_work` or :func:`magpipe.solvers.common.ws_scratch`."""
     if mode == MODE_GN:
         return gauss_newton_core(
             v,
@@ -202,8 +200,9 @@ def acquire_near(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pos
         ws,
         decide_mm,
     )
+    step, trial, g, g1, a, a1 = ws_scratch(ws)
     cost, iters, _ = refine(
-        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, ws_scratch(ws)
+        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
     )
     return cost, ambiguous, iters
 
@@ -214,7 +213,10 @@ def reject_and_refine(worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, 
     it (a cold path: a sample with an outlier).  Returns (cost, iterations, converged)."""
     use[worst] = False
     rejected[worst] += 1
-    return refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, sc)
+    step, trial, g, g1, a, a1 = sc
+    return refine(
+        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
+    )
 
 
 @njit(cache=True)
@@ -228,13 +230,17 @@ def one_out(mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc):
     best_cost = np.inf
     best = np.empty(3)
     trial_pose = np.empty(3)
+    step, trial, g, g1, a, a1 = sc
     for c in range(v.shape[0]):
         if not use[c]:
             continue
         use[c] = False
         for q in range(3):
             trial_pose[q] = pred[q]
-        cost, _, _ = refine(mode, v, inv_var, use, trial_pose, n_dof, st, m, h, jac, outside, ws, False, sc)
+        cost, _, _ = refine(
+            mode, v, inv_var, use, trial_pose, n_dof, st, m, h, jac, outside, ws, False,
+            step, trial, g, g1, a, a1,
+        )  # fmt: skip
         use[c] = True
         if cost < best_cost:
             best_cost = cost

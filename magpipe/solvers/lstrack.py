@@ -16,7 +16,6 @@ from numba import njit
 
 from ..field.kernels import predict_m, workspace
 from . import common as C
-from .base import Solver
 from .borrow import borrow, borrow_model
 from .common import (
     has_outside_noise,
@@ -115,223 +114,6 @@ def ls_work(n_ch, n_s, hmax):
     )
 
 
-@njit(cache=True, inline="always")
-def _predict(t_i, lock, carry, st, n_dof, pred):
-    """The constant-velocity prediction from the last two valid poses into ``pred`` (lock
-    lost: the last pose; none yet: the start hint).  Returns the time since the last pose."""
-    dt_last = 0.0
-    if lock:
-        dt_last = t_i - carry[K_T]
-        for q in range(3):
-            pred[q] = carry[K_X + q]
-        if carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
-            r = dt_last / (carry[K_T] - carry[K_TP])
-            for q in range(3):
-                pred[q] += r * (carry[K_X + q] - carry[K_PX + q])
-    elif carry[K_NPREV] > 0:
-        # lock lost: search around the last good pose, so the period count carries on (not
-        # coasting on its velocity: a platen that leaves the array and comes back would
-        # be looked for metres away)
-        for q in range(3):
-            pred[q] = carry[K_X + q]
-    else:
-        pred[0] = st[C.S_START_X]
-        pred[1] = st[C.S_START_Y]
-        pred[2] = st[C.S_THETA_FIXED]
-    if n_dof == 2:
-        pred[2] = st[C.S_THETA_FIXED]
-    return dt_last
-
-
-@njit(cache=True, inline="always")
-def _gap_reach(t_i, lock, carry, st, events):
-    """How far the platen may have gone unseen (0 without a gap).
-
-    After a gap (missing rows, invalid samples, lost lock) the motion must bridge it: past
-    half the look-alike distance it cannot, and the period count may be off (sticky).
-    """
-    reach = 0.0
-    if carry[K_NPREV] > 0:
-        dt_gap = t_i - carry[K_T]
-        interval = carry[K_T] - carry[K_TP] if carry[K_NPREV] >= 2 else 0.0
-        if carry[K_GAP] > 0 or not lock or (interval > 0.0 and dt_gap > 2.5 * interval):
-            reach = C.motion_reach_mm(dt_gap, st, carry[K_NPREV] >= 2)
-            if not lock and carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
-                # held at the last pose: it may have gone on at its last speed
-                d_t = carry[K_T] - carry[K_TP]
-                vx = (carry[K_X] - carry[K_PX]) / d_t
-                vy = (carry[K_X + 1] - carry[K_PX + 1]) / d_t
-                reach += np.hypot(vx, vy) * dt_gap
-            if reach > 0.5 * C.lookalike_mm(st) and carry[K_UNC] == 0.0:
-                carry[K_UNC] = 1.0
-                events[C.E_UNCERTAIN] += 1
-    return reach
-
-
-@njit(cache=True)
-def _one_out_fix(mode, v, inv_var, use, n_use, pred, pose, n_dof, st, m, h, jac, outside, ws, sc, limit):
-    """After a failed check: one spiked channel may have been explained by a pose away from
-    the motion.  The prediction with one channel out wins where it fits the rest within the
-    step limit and the channel left out is an outlier there: then ``pose`` takes it and
-    the channel is dropped from ``use``.  Returns (channel, cost), or (-1, inf)."""
-    c_out, c_cost, p_out = one_out(mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc)
-    if c_out < 0 or c_cost / max(n_use - 1 - n_dof, 1) > st[C.S_RES_GATE]:
-        return -1, np.inf
-    d_out = np.hypot(p_out[0] - pred[0], p_out[1] - pred[1])
-    predict_m(p_out, m, h, jac, outside, ws)
-    z_out = abs(v[c_out] - h[c_out]) * np.sqrt(inv_var[c_out])
-    if not (z_out > st[C.S_OUTLIER_GATE] and d_out <= limit):
-        return -1, np.inf
-    for q in range(3):
-        pose[q] = p_out[q]
-    use[c_out] = False
-    return c_out, c_cost
-
-
-@njit(cache=True, inline="always")
-def _flags(flags, acquired, ambiguous, carry, outside, events):
-    """A sample's flags (with the counts they add)."""
-    if acquired:
-        flags |= C.F_ACQUIRED
-    if ambiguous:
-        flags |= C.F_AMBIGUOUS
-        events[C.E_AMBIGUOUS] += 1
-    if carry[K_UNC] > 0.0:
-        flags |= C.F_PERIOD_UNCERTAIN
-    for s_ in range(outside.shape[0]):
-        if outside[s_]:
-            flags |= C.F_OUTSIDE_MAP
-    if flags & C.F_OUTSIDE_MAP:
-        events[C.E_OUTSIDE] += 1
-    return flags
-
-
-@njit(cache=True, inline="always")
-def _write(out, i, pose, diag, n_dof, res_rms, iters, valid, flags, cost):
-    """Row ``i`` of the output."""
-    out[i, C.O_X] = pose[0]
-    out[i, C.O_Y] = pose[1]
-    out[i, C.O_TH] = pose[2]
-    out[i, C.O_SX] = np.sqrt(diag[0])
-    out[i, C.O_SY] = np.sqrt(diag[1])
-    out[i, C.O_STH] = np.sqrt(diag[2]) if n_dof == 3 else 0.0
-    out[i, C.O_RES] = res_rms
-    out[i, C.O_ITER] = iters
-    out[i, C.O_VALID] = 1.0 if valid else 0.0
-    out[i, C.O_FLAGS] = flags
-    out[i, C.O_NIS] = cost
-
-
-@njit(cache=True, inline="always")
-def _accept(t_i, pose, lock, jumped, carry):
-    """A valid pose enters the history: the smoothed velocity (not from a jump), the last
-    two poses and their times; a pose re-acquired away from the prediction gives no
-    velocity."""
-    dt_acc = t_i - carry[K_T]
-    if lock and not jumped and carry[K_NPREV] >= 1 and dt_acc > 0:
-        g = VEL_GAIN if carry[K_NPREV] >= 2 else 1.0
-        for q in range(3):
-            carry[K_VS + q] += g * ((pose[q] - carry[K_X + q]) / dt_acc - carry[K_VS + q])
-    for q in range(3):
-        carry[K_PX + q] = carry[K_X + q]
-        carry[K_X + q] = pose[q]
-    carry[K_TP] = carry[K_T]
-    carry[K_T] = t_i
-    carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not jumped) else 1.0
-    carry[K_LOCK] = 1.0
-    carry[K_GAP] = 0.0
-
-
-@njit(cache=True, inline="always")
-def _step_limit(t_i, carry, st, sig):
-    """How far a tracked fix may lie from the prediction: the largest acceleration over the
-    time since the last pose (and the samples missed), 8 sigma of the fix, and any speed up
-    to the limit while no velocity is known yet."""
-    dt_last = t_i - carry[K_T]
-    limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) + 8.0 * sig + 1e-3
-    if carry[K_NPREV] < 2:
-        limit += st[C.S_MAX_SPEED] * dt_last
-    return limit
-
-
-@njit(cache=True)
-def _reacquire(
-    mode, v, inv_var, use, n_use, n_dof, pred, pose, alt, diag, st, m, h, jac, outside, ws, sc,
-    decide, limit, cost, flags, ambiguous, rejected, events,
-):  # fmt: skip
-    """A tracked sample failed a check: re-acquire around the prediction and keep whichever
-    explains the readings best, then test it for one outlier channel.  A cold path.
-
-    Returns (cost, channels used, flags, iterations, ambiguous, jumped away from the
-    motion, still failing the residual check); ``pose``, ``use`` and ``diag`` are updated.
-    """
-    min_ch = int(st[C.S_MIN_CHANNELS])
-    gate = st[C.S_RES_GATE]
-    outlier_gate = st[C.S_OUTLIER_GATE]
-    jumped = False
-    iters = 0
-    dof_left = max(n_use - n_dof, 1)
-    # re-acquire around the prediction and keep whichever explains the readings best
-    c_alt, amb, it2 = acquire_near(
-        mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws, decide
-    )
-    iters += it2
-    events[C.E_REACQUIRED] += 1
-    if c_alt < cost:
-        for q in range(3):
-            pose[q] = alt[q]
-        cost = c_alt
-        ambiguous = amb
-        jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
-    # the re-acquired pose may still carry one outlier channel (a spike that failed
-    # the residual check): drop it as at a tracked sample, once
-    predict_m(pose, m, h, jac, outside, ws)
-    worst, zmax, z2 = worst_channel(v, h, inv_var, use)
-    if (flags & C.F_REJECTED) == 0 and n_use > min_ch and worst >= 0 and zmax > outlier_gate:
-        n_use -= 1
-        dof_left = max(n_use - n_dof, 1)
-        flags |= C.F_REJECTED
-        cost, it2, conv = reject_and_refine(
-            worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
-        )
-        iters += it2
-    # one spiked channel may have been explained by a pose away from the motion:
-    # the prediction with one channel out wins where it fits the rest, the channel
-    # left out is an outlier there, and it lies nearer the prediction
-    if (flags & C.F_REJECTED) == 0 and n_use > min_ch:
-        c_out, c_cost = _one_out_fix(
-            mode,
-            v,
-            inv_var,
-            use,
-            n_use,
-            pred,
-            pose,
-            n_dof,
-            st,
-            m,
-            h,
-            jac,
-            outside,
-            ws,
-            sc,
-            limit,
-        )
-        if c_out >= 0:
-            rejected[c_out] += 1
-            n_use -= 1
-            dof_left = max(n_use - n_dof, 1)
-            flags |= C.F_REJECTED
-            cost = c_cost
-            jumped = False
-    predict_m(pose, m, h, jac, outside, ws)
-    _, _, g, _, a, _ = sc
-    normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, a, g)
-    inverse_diag(a, n_dof, diag)
-    bad = cost / dof_left > gate
-    return cost, n_use, flags, iters, ambiguous, jumped, bad
-
-
 @njit(cache=True, nogil=True)  # pieces of a log solve on threads (magpipe.parallel)
 def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events, work):
     """Track a batch of samples; fills ``out`` and updates ``carry`` in place.
@@ -386,8 +168,44 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
             events[C.E_INVALID] += 1
             continue
         lock = carry[K_LOCK] > 0
-        dt_last = _predict(t[i], lock, carry, st, n_dof, pred)
-        reach = _gap_reach(t[i], lock, carry, st, events)
+        # constant-velocity prediction from the last two valid poses
+        if lock:
+            dt_last = t[i] - carry[K_T]
+            for q in range(3):
+                pred[q] = carry[K_X + q]
+            if carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
+                r = dt_last / (carry[K_T] - carry[K_TP])
+                for q in range(3):
+                    pred[q] += r * (carry[K_X + q] - carry[K_PX + q])
+        elif carry[K_NPREV] > 0:
+            # lock lost: search around the last good pose, so the period count carries on (not
+            # coasting on its velocity: a platen that leaves the array and comes back would
+            # be looked for metres away)
+            for q in range(3):
+                pred[q] = carry[K_X + q]
+        else:
+            pred[0] = st[C.S_START_X]
+            pred[1] = st[C.S_START_Y]
+            pred[2] = st[C.S_THETA_FIXED]
+        if n_dof == 2:
+            pred[2] = st[C.S_THETA_FIXED]
+        # after a gap (missing rows, invalid samples, lost lock) the motion must bridge it:
+        # past half the look-alike distance it cannot, and the period count may be off
+        reach = 0.0
+        if carry[K_NPREV] > 0:
+            dt_gap = t[i] - carry[K_T]
+            interval = carry[K_T] - carry[K_TP] if carry[K_NPREV] >= 2 else 0.0
+            if carry[K_GAP] > 0 or not lock or (interval > 0.0 and dt_gap > 2.5 * interval):
+                reach = C.motion_reach_mm(dt_gap, st, carry[K_NPREV] >= 2)
+                if not lock and carry[K_NPREV] >= 2 and carry[K_T] > carry[K_TP]:
+                    # held at the last pose: it may have gone on at its last speed
+                    d_t = carry[K_T] - carry[K_TP]
+                    vx = (carry[K_X] - carry[K_PX]) / d_t
+                    vy = (carry[K_X + 1] - carry[K_PX + 1]) / d_t
+                    reach += np.hypot(vx, vy) * dt_gap
+                if reach > 0.5 * C.lookalike_mm(st) and carry[K_UNC] == 0.0:
+                    carry[K_UNC] = 1.0
+                    events[C.E_UNCERTAIN] += 1
         bridged = lock and carry[K_UNC] == 0.0
         decide = max(0.05 * st[C.S_PITCH], reach)
         # channels of sensors outside a residual map weigh with the plain model's residual
@@ -417,7 +235,25 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 n_rej += 1
                 flags |= C.F_REJECTED
             cost, iters, conv = refine(
-                mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, True, sc
+                mode,
+                v,
+                inv_var,
+                use,
+                pose,
+                n_dof,
+                st,
+                m,
+                h,
+                jac,
+                outside,
+                ws,
+                True,
+                sc_step,
+                sc_trial,
+                sc_g,
+                sc_g1,
+                sc_a,
+                sc_a1,
             )
         else:
             cost, ambiguous, iters = acquire_near(
@@ -444,7 +280,25 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 pose[0] -= sx
                 pose[1] -= sy
                 cost, it2, conv = refine(
-                    mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, sc
+                    mode,
+                    v,
+                    inv_var,
+                    use,
+                    pose,
+                    n_dof,
+                    st,
+                    m,
+                    h,
+                    jac,
+                    outside,
+                    ws,
+                    False,
+                    sc_step,
+                    sc_trial,
+                    sc_g,
+                    sc_g1,
+                    sc_a,
+                    sc_a1,
                 )
                 iters += it2
         # checks: residual against the noise, step against the motion
@@ -453,20 +307,91 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
         inverse_diag(sc_a, n_dof, diag)
         sig = np.sqrt(max(diag[0], 0.0) + max(diag[1], 0.0))
         bad = cost / dof_left > gate
-        limit = _step_limit(t[i], carry, st, sig) if lock else 0.0
-        if lock and not bad and np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
-            bad = True
+        limit = 0.0
+        if lock:
+            dt_last = t[i] - carry[K_T]
+            limit = 0.5 * st[C.S_MAX_STEP_MM] * dt_last * dt_last * (1.0 + carry[K_GAP]) + 8.0 * sig + 1e-3
+            if carry[K_NPREV] < 2:  # no velocity known yet: any speed up to the limit
+                limit += st[C.S_MAX_SPEED] * dt_last
+            if not bad and np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
+                bad = True
         if bad and lock:
-            cost, n_use, flags, it2, ambiguous, jumped, bad = _reacquire(
-                mode, v, inv_var, use, n_use, n_dof, pred, pose, alt, diag, st, m, h, jac, outside, ws, sc,
-                decide, limit, cost, flags, ambiguous, rejected, events,
-            )  # fmt: skip
+            # re-acquire around the prediction and keep whichever explains the readings best
+            c_alt, amb, it2 = acquire_near(
+                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws, decide
+            )
             iters += it2
+            events[C.E_REACQUIRED] += 1
             acquired = True
-        flags = _flags(flags, acquired, ambiguous, carry, outside, events)
+            if c_alt < cost:
+                for q in range(3):
+                    pose[q] = alt[q]
+                cost = c_alt
+                ambiguous = amb
+                jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
+            # the re-acquired pose may still carry one outlier channel (a spike that failed
+            # the residual check): drop it as at a tracked sample, once
+            predict_m(pose, m, h, jac, outside, ws)
+            worst, zmax, z2 = worst_channel(v, h, inv_var, use)
+            if (flags & C.F_REJECTED) == 0 and n_use > min_ch and worst >= 0 and zmax > outlier_gate:
+                n_use -= 1
+                dof_left = max(n_use - n_dof, 1)
+                flags |= C.F_REJECTED
+                cost, it2, conv = reject_and_refine(
+                    worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
+                )
+                iters += it2
+            # one spiked channel may have been explained by a pose away from the motion:
+            # the prediction with one channel out wins where it fits the rest, the channel
+            # left out is an outlier there, and it lies nearer the prediction
+            if (flags & C.F_REJECTED) == 0 and n_use > min_ch:
+                c_out, c_cost, p_out = one_out(
+                    mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc
+                )
+                if c_out >= 0 and c_cost / max(n_use - 1 - n_dof, 1) <= gate:
+                    d_out = np.hypot(p_out[0] - pred[0], p_out[1] - pred[1])
+                    predict_m(p_out, m, h, jac, outside, ws)
+                    z_out = abs(v[c_out] - h[c_out]) * np.sqrt(inv_var[c_out])
+                    nearer = d_out < np.hypot(pose[0] - pred[0], pose[1] - pred[1])
+                    if z_out > outlier_gate and d_out <= limit and (bad or nearer):
+                        for q in range(3):
+                            pose[q] = p_out[q]
+                        use[c_out] = False
+                        rejected[c_out] += 1
+                        n_use -= 1
+                        dof_left = max(n_use - n_dof, 1)
+                        flags |= C.F_REJECTED
+                        cost = c_cost
+                        jumped = False
+            predict_m(pose, m, h, jac, outside, ws)
+            normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
+            inverse_diag(sc_a, n_dof, diag)
+            bad = cost / dof_left > gate
+        if acquired:
+            flags |= C.F_ACQUIRED
+        if ambiguous:
+            flags |= C.F_AMBIGUOUS
+            events[C.E_AMBIGUOUS] += 1
+        if carry[K_UNC] > 0.0:
+            flags |= C.F_PERIOD_UNCERTAIN
+        for s_ in range(outside.shape[0]):
+            if outside[s_]:
+                flags |= C.F_OUTSIDE_MAP
+        if flags & C.F_OUTSIDE_MAP:
+            events[C.E_OUTSIDE] += 1
         valid = np.isfinite(cost) and not bad
         jres, _ = weighted_cost(v, h, ones, use)
-        _write(out, i, pose, diag, n_dof, np.sqrt(jres / n_use), iters, valid, flags, cost)
+        out[i, C.O_X] = pose[0]
+        out[i, C.O_Y] = pose[1]
+        out[i, C.O_TH] = pose[2]
+        out[i, C.O_SX] = np.sqrt(diag[0])
+        out[i, C.O_SY] = np.sqrt(diag[1])
+        out[i, C.O_STH] = np.sqrt(diag[2]) if n_dof == 3 else 0.0
+        out[i, C.O_RES] = np.sqrt(jres / n_use)
+        out[i, C.O_ITER] = iters
+        out[i, C.O_VALID] = 1.0 if valid else 0.0
+        out[i, C.O_FLAGS] = flags
+        out[i, C.O_NIS] = cost
         if not valid:
             events[C.E_INVALID] += 1
             carry[K_GAP] += 1
@@ -474,17 +399,18 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 carry[K_LOCK] = 0.0
                 events[C.E_LOST] += 1
             continue
-        _accept(t[i], pose, lock, jumped, carry)
-
-
-class LsSolver(Solver):
-    """The per-sample least-squares solvers (nls, glsdc): :func:`ls_track` in ``mode``."""
-
-    mode = -1
-    carry_size = CARRY_SIZE
-    shift_carry = staticmethod(ls_shift_carry)
-
-    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
-        return ls_batch(
-            self.mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
-        )
+        # accept: shift history
+        dt_acc = t[i] - carry[K_T]
+        if lock and not jumped and carry[K_NPREV] >= 1 and dt_acc > 0:
+            g = VEL_GAIN if carry[K_NPREV] >= 2 else 1.0
+            for q in range(3):
+                carry[K_VS + q] += g * ((pose[q] - carry[K_X + q]) / dt_acc - carry[K_VS + q])
+        for q in range(3):
+            carry[K_PX + q] = carry[K_X + q]
+            carry[K_X + q] = pose[q]
+        carry[K_TP] = carry[K_T]
+        carry[K_T] = t[i]
+        # a pose re-acquired away from the prediction gives no velocity
+        carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not jumped) else 1.0
+        carry[K_LOCK] = 1.0
+        carry[K_GAP] = 0.0
