@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .absolute import in_maps, mapped_box
 from .caltable import UNITS
 from .errors import InputError, ModelError
 
@@ -48,26 +49,6 @@ def _solve_plain(model, readings, x0, y0, dof):
     return pose[:, 0], pose[:, 1], pose[:, 2]
 
 
-def _inside(maps, x, y):
-    """Poses (theta = 0) at which every sensor lies inside its fitted map."""
-    from .field.kernels import predict_many
-
-    poses = np.ascontiguousarray(np.stack([x, y, np.zeros_like(x)], axis=1))
-    n, c = len(x), len(maps.channels)
-    out = np.zeros((n, len(maps.layout.sensors)), dtype=np.int64)
-    predict_many(poses, *maps.arrays(), np.empty((n, c)), np.empty((n, c, 3)), out)
-    return ~out.any(axis=1)
-
-
-def map_area(maps):
-    """The platen positions (theta = 0) whose sensors all lie on their fitted maps: (lo, hi)."""
-    a = maps.arrays()
-    pad = int(maps.residual_map.info.get("margin_knots", 0))
-    lo = a.map_origin + pad * a.map_step - a.sensor_xy
-    hi = lo + (a.map_shape - 1) * a.map_step
-    return lo.max(axis=0), hi.min(axis=0)
-
-
 def table_from_maps(maps, model, *, cell_mm=0.25, dof=2, fill="none", outside="invalid"):
     """A :class:`~magpipe.caltable.CalTable` of the plain ``model``'s error, from ``maps``.
 
@@ -87,9 +68,10 @@ def table_from_maps(maps, model, *, cell_mm=0.25, dof=2, fill="none", outside="i
     cell = float(cell_mm)
     if not np.isfinite(cell) or cell <= 0:
         raise InputError(f"cell size must be a positive number of mm; got {cell_mm}")
-    lo, hi = map_area(maps)
-    if np.any(hi <= lo):
+    box = mapped_box(maps)  # the platen poses whose sensors all lie on their maps (theta = 0)
+    if box is None:
         raise ModelError("the sensors' maps have no platen position in common")
+    lo, hi = np.array([box[0], box[2]]), np.array([box[1], box[3]])
     i0 = np.ceil(lo / cell - 0.5)
     origin = i0 * cell
     shape = tuple(int(v) for v in np.floor(hi / cell - 0.5) - i0 + 1)
@@ -107,7 +89,7 @@ def table_from_maps(maps, model, *, cell_mm=0.25, dof=2, fill="none", outside="i
         px, py = gx + (px - ex), gy + (py - ey)
     qs = ["x", "y"] + (["theta"] if dof == 3 else [])
     e = {"x": px - ex, "y": py - ey, "theta": -eth}
-    empty = (~_inside(maps, px, py)).reshape(shape)
+    empty = ~in_maps(maps, np.stack([px, py, np.zeros_like(px)], axis=1)).reshape(shape)
     err = {q: np.where(empty, np.nan, e[q].reshape(shape)) for q in qs}
     std = {q: np.full(shape, np.nan) for q in qs}
     filled = np.zeros(shape, bool)
