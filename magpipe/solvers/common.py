@@ -219,29 +219,9 @@ def gauss_newton_ws(v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h,
     Returns (cost, iterations, converged); ``h`` and ``jac`` hold the model at the
     returned pose.  ``m`` is the model's tuple of arrays (ModelArrays).
     """
-    step, trial, g, g1, a, a1 = ws_scratch(ws)
+    sc = ws_scratch(ws)
     return gauss_newton_core(
-        v,
-        inv_var,
-        use,
-        pose,
-        n_dof,
-        max_iter,
-        tol_mm,
-        huber,
-        m,
-        h,
-        jac,
-        outside,
-        ws,
-        False,
-        False,
-        step,
-        trial,
-        g,
-        g1,
-        a,
-        a1,
+        v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, False, False, sc
     )
 
 
@@ -291,27 +271,7 @@ def linear_move(v, inv_var, use, pose, step, scale, n_dof, h, jac):
 
 @njit(cache=True, inline="always")
 def gauss_newton_core(
-    v,
-    inv_var,
-    use,
-    pose,
-    n_dof,
-    max_iter,
-    tol_mm,
-    huber,
-    m,
-    h,
-    jac,
-    outside,
-    ws,
-    have_h,
-    shortcut,
-    step,
-    trial,
-    g,
-    g1,
-    a,
-    a1,
+    v, inv_var, use, pose, n_dof, max_iter, tol_mm, huber, m, h, jac, outside, ws, have_h, shortcut, sc
 ):
     """:func:`gauss_newton_ws`; with ``have_h`` the caller has h, jac at ``pose`` already.
 
@@ -320,9 +280,10 @@ def gauss_newton_core(
     is below it.  With ``shortcut`` (plain least squares only), a first step that small
     is taken on the linearized model: the readings there are ``h + J step``, which differ
     from the model's by less than the step's own error, so no evaluation is spent on
-    checking it (a warm-started tracker's usual sample: one model evaluation).  ``step`` ..
-    ``a1`` are work arrays (:func:`ws_scratch`).
+    checking it (a warm-started tracker's usual sample: one model evaluation).  ``sc`` holds
+    the work arrays step, trial, g, g1, a, a1 (:func:`ws_scratch`).
     """
+    step, trial, g, g1, a, a1 = sc
     lam = 0.0
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)

@@ -26,7 +26,15 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["deleted_z2", "ekf_nominal", "forward_rows", "sym_downdate", "ukf_nominal", "ukf_residual_ss"]
+__all__ = [
+    "deleted_z2",
+    "ekf_nominal",
+    "forward_rows",
+    "whiten",
+    "sym_downdate",
+    "ukf_nominal",
+    "ukf_residual_ss",
+]
 
 
 @njit(cache=True)
@@ -264,6 +272,22 @@ def ukf_residual_ss(white, nu, idx, lsu, dinv, var, z):
     return ss
 
 
+@njit(cache=True, inline="always")
+def whiten(v, yhat, idx, nu, lsu, dinv, white):
+    """``white = L^-1 (v - yhat)[idx[:nu]]`` by forward substitution (``L`` the lower factor
+    ``lsu`` of the innovation covariance, ``dinv`` its reciprocal diagonal); returns the NIS,
+    ``|white|^2``."""
+    nis = 0.0
+    for a in range(nu):
+        q = v[idx[a]] - yhat[idx[a]]
+        for k in range(a):
+            q -= lsu[a, k] * white[k]
+        q *= dinv[a]
+        white[a] = q
+        nis += q * q
+    return nis
+
+
 @njit(cache=True)
 def forward_rows(src, n_rows, nu, idx, lsu, dinv, white, kg, out):
     """Rows r < n_rows of W^T = (L^-1 src[:, idx]^T)^T into ``kg`` and ``out[r] = W^T_r white``.
@@ -328,14 +352,7 @@ def ukf_nominal(
                 dinv[a] = 1.0 / d
             else:
                 lsu[a, b] = s * dinv[b]
-    nis = 0.0
-    for a in range(nu):  # white = L^-1 nu
-        q = v[idx[a]] - yhat[idx[a]]
-        for k in range(a):
-            q -= lsu[a, k] * white[k]
-        q *= dinv[a]
-        white[a] = q
-        nis += q * q
+    nis = whiten(v, yhat, idx, nu, lsu, dinv, white)
     if zfail or not nis <= gate * nu or (nis > og2 and deleted_z2(white, nu, lsu, dinv, z, su)[0] > og2):
         return False, nis, 0.0, nu, False
     # E = L^-1 dy^T (rows of kg hold E^T), g = E^T white (in z), G = E^T E (in q3[:nm, 3:])

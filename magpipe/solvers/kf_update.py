@@ -13,7 +13,7 @@ from numba import njit
 
 from . import common as C
 from .ekf import measure
-from .kf_nominal import deleted_z2, forward_rows, sym_downdate, ukf_residual_ss
+from .kf_nominal import deleted_z2, forward_rows, sym_downdate, ukf_residual_ss, whiten
 from .kf_state import MODE_UKF
 from .linalg import chol_psd, chol_solve, repair_cov
 
@@ -59,14 +59,7 @@ def innovation(v, n_use, n_min, gate, ogate, w):
         chol_psd(su, nu, lsu)
         for a in range(nu):
             dinv[a] = 1.0 / lsu[a, a]
-        nis = 0.0
-        for a in range(nu):  # forward substitution: white = L^-1 nu
-            q = v[idx[a]] - yhat[idx[a]]
-            for k in range(a):
-                q -= lsu[a, k] * white[k]
-            q *= dinv[a]
-            white[a] = q
-            nis += q * q
+        nis = whiten(v, yhat, idx, nu, lsu, dinv, white)
         # a channel's squared normalized innovation, either kind, is at most the NIS: the
         # leave-one-out test (and the channel to drop) is needed only where a gate may fail
         z2 = 0.0

@@ -44,40 +44,21 @@ def glsdc_linear_iterations(q, alpha, tol_j, max_iter):
 
 
 @njit(cache=True, inline="always")
-def glsdc_refine(
-    v,
-    inv_var,
-    use,
-    pose,
-    n_dof,
-    max_iter,
-    alpha,
-    tol_j,
-    huber,
-    m,
-    h,
-    jac,
-    outside,
-    ws,
-    have_h,
-    shortcut,
-    tol_mm,
-    step,
-    trial,
-    g,
-    g1,
-    a,
-    a1,
-):
+def glsdc_refine(v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, sc):
     """Kawato-Kim's modified GLSDC: x <- x + alpha (H^T W H)^-1 H^T W dy until J stops falling.
 
-    With ``shortcut`` (plain least squares only), once the full Gauss-Newton step is so
+    The settings ``st`` give the iteration cap, alpha, tol_j, the Huber threshold and the
+    shortcut: with it (plain least squares only), once the full Gauss-Newton step is so
     small that the model is linear over it (its error ~ k step^2 below ``tol_mm``), the
     remaining iterations are those of the linearized model, in closed form
     (:func:`glsdc_linear_iterations`), without evaluating the model at each (the count can
     differ by one where J's fall is at ``tol_j``; tests/test_estimate.py bounds the effect).
-    ``step`` .. ``a1`` are work arrays (:func:`ls_work`, :func:`magpipe.solvers.common.ws_scratch`).
+    ``sc`` holds the work arrays step, trial, g, g1, a, a1 (:func:`ls_work`,
+    :func:`magpipe.solvers.common.ws_scratch`).
     """
+    step, trial, g, g1, a, a1 = sc
+    max_iter, alpha, tol_j, huber = int(st[C.S_MAX_ITER]), st[C.S_ALPHA], st[C.S_TOL_J], st[C.S_HUBER]
+    shortcut, tol_mm = st[C.S_SHORTCUT] > 0, st[C.S_TOL_MM]
     if not have_h:
         predict_m(pose, m, h, jac, outside, ws)
     cost = normal_equations_into(v, h, jac, inv_var, use, n_dof, huber, a, g)
@@ -119,58 +100,31 @@ def glsdc_refine(
 
 
 @njit(cache=True, inline="always")
-def refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, step, trial, g, g1, a, a1):
-    """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; work arrays
-    ``step`` .. ``a1`` from :func:`ls_work` or :func:`magpipe.solvers.common.ws_scratch`."""
+def refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, sc):
+    """The solver's own refinement of ``pose``: Gauss-Newton (nls) or GLSDC; ``sc`` holds the
+    work arrays step .. a1 (:func:`ls_work` or :func:`magpipe.solvers.common.ws_scratch`)."""
     if mode == MODE_GN:
+        max_iter, tol_mm, huber = int(st[C.S_MAX_ITER]), st[C.S_TOL_MM], st[C.S_HUBER]
+        shortcut = st[C.S_SHORTCUT] > 0
         return gauss_newton_core(
             v,
             inv_var,
             use,
             pose,
             n_dof,
-            int(st[C.S_MAX_ITER]),
-            st[C.S_TOL_MM],
-            st[C.S_HUBER],
+            max_iter,
+            tol_mm,
+            huber,
             m,
             h,
             jac,
             outside,
             ws,
             have_h,
-            st[C.S_SHORTCUT] > 0,
-            step,
-            trial,
-            g,
-            g1,
-            a,
-            a1,
+            shortcut,
+            sc,
         )
-    return glsdc_refine(
-        v,
-        inv_var,
-        use,
-        pose,
-        n_dof,
-        int(st[C.S_MAX_ITER]),
-        st[C.S_ALPHA],
-        st[C.S_TOL_J],
-        st[C.S_HUBER],
-        m,
-        h,
-        jac,
-        outside,
-        ws,
-        have_h,
-        st[C.S_SHORTCUT] > 0,
-        st[C.S_TOL_MM],
-        step,
-        trial,
-        g,
-        g1,
-        a,
-        a1,
-    )
+    return glsdc_refine(v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, have_h, sc)
 
 
 @njit(cache=True)
@@ -200,9 +154,8 @@ def acquire_near(mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, pos
         ws,
         decide_mm,
     )
-    step, trial, g, g1, a, a1 = ws_scratch(ws)
     cost, iters, _ = refine(
-        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
+        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, ws_scratch(ws)
     )
     return cost, ambiguous, iters
 
@@ -213,10 +166,7 @@ def reject_and_refine(worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, 
     it (a cold path: a sample with an outlier).  Returns (cost, iterations, converged)."""
     use[worst] = False
     rejected[worst] += 1
-    step, trial, g, g1, a, a1 = sc
-    return refine(
-        mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, step, trial, g, g1, a, a1
-    )
+    return refine(mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, sc)
 
 
 @njit(cache=True)
@@ -230,17 +180,13 @@ def one_out(mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc):
     best_cost = np.inf
     best = np.empty(3)
     trial_pose = np.empty(3)
-    step, trial, g, g1, a, a1 = sc
     for c in range(v.shape[0]):
         if not use[c]:
             continue
         use[c] = False
         for q in range(3):
             trial_pose[q] = pred[q]
-        cost, _, _ = refine(
-            mode, v, inv_var, use, trial_pose, n_dof, st, m, h, jac, outside, ws, False,
-            step, trial, g, g1, a, a1,
-        )  # fmt: skip
+        cost, _, _ = refine(mode, v, inv_var, use, trial_pose, n_dof, st, m, h, jac, outside, ws, False, sc)
         use[c] = True
         if cost < best_cost:
             best_cost = cost

@@ -16,6 +16,7 @@ from numba import njit
 
 from ..field.kernels import predict_m, workspace
 from . import common as C
+from .base import Solver
 from .borrow import borrow, borrow_model
 from .common import (
     has_outside_noise,
@@ -46,6 +47,21 @@ K_VS = 11  # smoothed velocity (3): nls's warm start
 K_UNC = 14  # 1 after a gap the motion could not bridge: the period count may be off since
 CARRY_SIZE = 15
 VEL_GAIN = 0.2  # smoothing of the warm start's velocity (exponential, per sample)
+
+
+class LsSolver(Solver):
+    """A per-sample least-squares solver (nls, glsdc): :func:`ls_track` in its ``mode``."""
+
+    mode = MODE_GN
+    carry_size = CARRY_SIZE
+
+    def run_batch(self, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
+        return ls_batch(
+            self.mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
+        )
+
+    def shift_carry(self, carry, dx_mm, dy_mm):
+        return ls_shift_carry(carry, dx_mm, dy_mm)
 
 
 def ls_batch(mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events):
@@ -138,16 +154,12 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
     jac = borrow(work.jac)
     outside = borrow(work.outside)
     ws = borrow(work.ws)
-    sc_step = borrow(work.step)
-    sc_trial = borrow(work.trial)
-    sc_g = borrow(work.g)
-    sc_g1 = borrow(work.g1)
-    sc_a = borrow(work.a)
-    sc_a1 = borrow(work.a1)
     ones = borrow(work.ones)
     v = borrow(work.v)
     pose = borrow(work.pose)
-    sc = (sc_step, sc_trial, sc_g, sc_g1, sc_a, sc_a1)
+    sc_g = borrow(work.g)  # the normal equations at the fix (the checks' sigma)
+    sc_a = borrow(work.a)
+    sc = (borrow(work.step), borrow(work.trial), sc_g, borrow(work.g1), sc_a, borrow(work.a1))
     pred = borrow(work.pred)
     alt = borrow(work.alt)
     diag = borrow(work.diag)
@@ -235,25 +247,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 n_rej += 1
                 flags |= C.F_REJECTED
             cost, iters, conv = refine(
-                mode,
-                v,
-                inv_var,
-                use,
-                pose,
-                n_dof,
-                st,
-                m,
-                h,
-                jac,
-                outside,
-                ws,
-                True,
-                sc_step,
-                sc_trial,
-                sc_g,
-                sc_g1,
-                sc_a,
-                sc_a1,
+                mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, True, sc
             )
         else:
             cost, ambiguous, iters = acquire_near(
@@ -280,25 +274,7 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
                 pose[0] -= sx
                 pose[1] -= sy
                 cost, it2, conv = refine(
-                    mode,
-                    v,
-                    inv_var,
-                    use,
-                    pose,
-                    n_dof,
-                    st,
-                    m,
-                    h,
-                    jac,
-                    outside,
-                    ws,
-                    False,
-                    sc_step,
-                    sc_trial,
-                    sc_g,
-                    sc_g1,
-                    sc_a,
-                    sc_a1,
+                    mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, False, sc
                 )
                 iters += it2
         # checks: residual against the noise, step against the motion
