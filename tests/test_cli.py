@@ -43,6 +43,32 @@ def test_help_is_fast_and_imports_nothing_heavy():
     assert out.stdout.strip() == "[]"
 
 
+def test_estimate_loads_no_scipy_linalg_nor_pandas(run, tmp_path):
+    """A small estimate's start-up: numba's BLAS check is served by the one extension module
+    (magpipe.field.jit), not all of scipy.linalg; pandas stays out; the result is the same."""
+    log, model = tmp_path / "z.parquet", tmp_path / "m.json"
+    assert run("simulate", "--duration", 1, "--seed", 2, "-o", log).exit_code == 0
+    assert run("fit", log, "-o", model).exit_code == 0
+    outs = {}
+    for how in ("preload", "plain"):
+        outs[how] = tmp_path / f"{how}.parquet"
+        code = (
+            "import sys\n"
+            + ("import scipy.linalg\n" if how == "plain" else "")
+            + "from magpipe.cli import main\n"
+            + f"main(['estimate', {str(log)!r}, '--model', {str(model)!r}, '--solver', 'ukf', "
+            + f"'-o', {str(outs[how])!r}], standalone_mode=False)\n"
+            + "import numba.np.arraymath as am\n"
+            + "print(sorted(m for m in ('scipy.linalg', 'pandas') if m in sys.modules), am._HAVE_BLAS)\n"
+        )
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        want = "['scipy.linalg'] True" if how == "plain" else "[] True"
+        assert res.stdout.strip() == want, res.stderr
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(outs["preload"]).equals(pq.read_table(outs["plain"]))
+
+
 def test_version(run):
     res = run("--version")
     assert res.exit_code == 0 and "magpipe, version" in res.output

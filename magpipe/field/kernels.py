@@ -32,6 +32,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from . import jit  # noqa: F401  (numba's start-up without scipy.linalg)
+
 __all__ = ["predict_ws", "predict_m", "predict_points", "workspace", "predict_many"]
 
 
