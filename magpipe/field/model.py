@@ -367,9 +367,11 @@ class FieldModel:
             tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
 
     @classmethod
-    def from_dict(cls, doc, path="<model>"):
-        """Build a FieldModel from its JSON document, checking it is consistent."""
-        validate(doc, "model", path)
+    def from_dict(cls, doc, path="<model>", *, validated=False):
+        """Build a FieldModel from its JSON document, checking it is consistent (``validated``:
+        the document has passed the model schema already, as :func:`load_model`'s has)."""
+        if not validated:
+            validate(doc, "model", path)
         lay = Layout.from_dict(doc["layout"], path=f"{path} layout")
         basis, harmonics = doc["basis"], tuple(int(h) for h in doc["harmonics"])
         terms = make_terms(basis, harmonics)
@@ -503,4 +505,4 @@ def load_model(path):
     if isinstance(path, FieldModel):
         return path
     doc = read_json(path, "model")
-    return FieldModel.from_dict(doc, path=str(path))
+    return FieldModel.from_dict(doc, path=str(path), validated=True)
