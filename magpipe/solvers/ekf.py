@@ -19,6 +19,7 @@ from numba import njit
 
 from ..field.kernels import predict_m
 from . import common as C
+from .linalg import mul_into
 
 __all__ = ["ekf_moments", "measure"]
 
@@ -82,12 +83,7 @@ def ekf_moments(x, p, dof, na, nx, st, m, mx, my, xlin, w):
         for q in range(nm):
             s += hmat[c, q] * (x[q] - xlin[q])
         yhat[c] = s
-    for r in range(nx):
-        for c in range(n_ch):
-            s = 0.0
-            for q in range(nm):
-                s += p[r, q] * hmat[c, q]
-            pxy[r, c] = s
+    mul_into(p, hmat, pxy, nx, n_ch, nm, True)  # P H^T
     for a in range(n_ch):
         for b in range(a + 1):
             s = 0.0

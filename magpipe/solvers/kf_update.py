@@ -15,7 +15,7 @@ from . import common as C
 from .ekf import measure
 from .kf_nominal import deleted_z2, forward_rows, sym_downdate, ukf_residual_ss, whiten
 from .kf_state import MODE_UKF
-from .linalg import chol_psd, chol_solve, repair_cov
+from .linalg import chol_psd, chol_solve, mul_into, repair_cov
 
 __all__ = ["apply_gain", "innovation", "linear_posterior_ss", "pose_measurement", "posterior"]
 
@@ -150,12 +150,7 @@ def apply_gain(mode, x, p, nx, nm, nu, w):
                     for a in range(nu):
                         s -= kg[r, a] * hmat[idx[a], c]
                 amat[r, c] = s
-        for r in range(nx):
-            for c in range(nx):
-                s = 0.0
-                for q in range(nx):
-                    s += amat[r, q] * p[q, c]
-                tmat[r, c] = s
+        mul_into(amat, p, tmat, nx, nx, nx, False)
         for r in range(nx):
             for c in range(r + 1):
                 s = 0.0
@@ -191,12 +186,7 @@ def pose_measurement(x, p, nx, dof, w):
         for a in range(dof):
             brow[a] = p[r, a]
         chol_solve(lz, dof, brow, kg[r])
-    for r in range(nx):
-        for c in range(nx):
-            s = 0.0
-            for a in range(dof):
-                s += kg[r, a] * p[a, c]
-            tmat[r, c] = s
+    mul_into(kg, p, tmat, nx, nx, dof, False)
     for r in range(nx):
         s = 0.0
         for a in range(dof):

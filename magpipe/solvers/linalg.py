@@ -90,3 +90,15 @@ def repair_cov(p, n, l):
                 p[i, j] = s
                 p[j, i] = s
     return status
+
+
+@njit(cache=True, inline="always")
+def mul_into(a, b, out, n_rows, n_cols, n_in, b_transposed):
+    """``out[:n_rows, :n_cols] = a[:n_rows, :n_in] @ b`` over ``b[:n_in, :n_cols]``, or over
+    ``b[:n_cols, :n_in]`` transposed (``b_transposed``, a constant where inlined)."""
+    for r in range(n_rows):
+        for c in range(n_cols):
+            s = 0.0
+            for q in range(n_in):
+                s += a[r, q] * (b[c, q] if b_transposed else b[q, c])
+            out[r, c] = s
