@@ -121,22 +121,21 @@ def main():
         rows.append(
             (f"I/O floor, {n:,} rows", f"{n / floor:,.0f}", f"{floor:.2f}", f"{floor_rss:.0f}", "1.00x", "")
         )
+        # the targets at the default --jobs (auto: both cores here, what a user's run does),
+        # and each run in order (--jobs 1) beside it: the speed-up of the pieces
         targets = {("nls", 2): 2.5, ("ukf", 2): 3.0, ("nls", 3): 3.5, ("ukf", 3): 4.5}
-        seq = {}
         for (s, dof), target in targets.items():
-            wall, rss = timed(_estimate(big, model, out, s, dof, "--jobs", "1"), args.repeat)
-            seq[s, dof] = wall
+            wall, rss = timed(_estimate(big, model, out, s, dof), args.repeat)
             rows.append(
                 (f"estimate {n:,}, {s} dof {dof}", f"{n / wall:,.0f}", f"{wall:.2f}", f"{rss:.0f}",
                  f"{wall / floor:.2f}x floor", _mark(wall / floor, target))
             )  # fmt: skip
-        for dof in (2, 3):
-            wall, rss = timed(_estimate(big, model, out, "nls", dof, "--jobs", "2"), args.repeat)
-            speedup = seq["nls", dof] / wall
-            verdict = "ok" if speedup >= 1.6 else "under"
+            seq, rss = timed(_estimate(big, model, out, s, dof, "--jobs", "1"), args.repeat)
+            speedup = seq / wall
+            goal = f">= 1.6: {'ok' if speedup >= 1.6 else 'under'}" if s == "nls" else ""
             rows.append(
-                (f"estimate {n:,}, nls dof {dof} --jobs 2", f"{n / wall:,.0f}", f"{wall:.2f}",
-                 f"{rss:.0f}", f"{speedup:.2f}x in order", f">= 1.6: {verdict}")
+                ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{rss:.0f}",
+                 f"{speedup:.2f}x faster with {os.cpu_count()} jobs", goal)
             )  # fmt: skip
     print(f"python -c 'import numpy, pandas, pyarrow.parquet': {imports:.2f} s (median)")
     head = ("run", "samples/s", "wall s", "peak MB", "ratio", "target")

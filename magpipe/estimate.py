@@ -344,7 +344,7 @@ def estimate_log(
     settings : SolverSettings
     noise_v : reading noise per channel (V rms), default the model's fit residual
     gap_mm : air gap to evaluate the model at (default: the gap it was fitted at)
-    jobs : threads for nls and glsdc (pieces of each batch stitched at the seams, see
+    jobs : threads (pieces of each batch solved at once and stitched at the seams, see
         :mod:`magpipe.parallel`); 1 solves in order
     """
     model = load_model(model)
@@ -392,7 +392,7 @@ def estimate(
     :func:`magpipe.calibrate.apply_cal`), with its outside policy unless
     ``caltable_outside`` (``invalid`` or ``clamp``) is given; ``force`` applies a table
     built for another model or layout.  ``progress(n_done, n_total)`` is called per batch.
-    ``jobs`` threads solve nls and glsdc in pieces (``auto``: all cores on logs of
+    ``jobs`` threads solve each batch in pieces (``auto``: all cores on logs of
     :data:`AUTO_JOBS_ROWS` rows or more).  Returns an :class:`EstimateResult`.
     """
     import pyarrow.parquet as pq

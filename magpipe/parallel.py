@@ -1,13 +1,15 @@
 """A batch solved in pieces on several cores, stitched at the seams by the field's lattice.
 
-nls and glsdc solve each sample from the last one's pose, so a batch can be cut into
-pieces.  The first piece carries on from the batch before; each later one starts afresh
-on a few rows before its own (the overlap), acquiring globally in whatever period cell or
-twin the readings first point to.  At a seam the overlap rows, solved by both neighbours,
-give the lattice vector between the two frames, and the piece is shifted by it.  Where
-the neighbours do not agree on the overlap to a tenth of the noise-limited precision
-(another local minimum on a loose model, nothing valid across the seam), the piece is
-solved again in order from the earlier piece's state, exactly as a run in order would.
+nls and glsdc solve each sample from the last one's pose, and a Kalman filter forgets its
+start within a few samples (its bandwidth at the default process noise), so a batch can be
+cut into pieces.  The first piece carries on from the batch before; each later one starts
+afresh on a few rows before its own (the overlap), acquiring globally in whatever period
+cell or twin the readings first point to (a filter converges there too).  At a seam the
+overlap rows, solved by both neighbours, give the lattice vector between the two frames,
+and the piece is shifted by it.  Where the neighbours do not agree on the overlap to a
+tenth of the noise-limited precision (another local minimum on a loose model, nothing
+valid across the seam), the piece is solved again in order from the earlier piece's
+state, exactly as a run in order would.
 The events of a fresh acquisition on the overlap are not counted.
 
 The kernels release the GIL (``nogil``), so the pieces run on threads.  The sticky period
@@ -26,7 +28,7 @@ from .solvers import common as C
 
 __all__ = ["PieceSolver", "PARALLEL_SOLVERS", "MIN_PIECE_ROWS"]
 
-PARALLEL_SOLVERS = ("nls", "glsdc")
+PARALLEL_SOLVERS = ("nls", "glsdc", "ekf", "ukf")
 MIN_PIECE_ROWS = 20_000  # below this a piece's thread costs more than it saves
 OVERLAP_ROWS = 64
 SEAM_SIGMA = 0.1  # neighbours agreeing within this share of the position std: one track

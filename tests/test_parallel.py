@@ -41,7 +41,7 @@ def _same(seq, par, tol_mm, worst_mm):
         assert d[ok].max() <= worst_mm
 
 
-@pytest.mark.parametrize("solver", ["nls", "glsdc"])
+@pytest.mark.parametrize("solver", ["nls", "glsdc", "ekf", "ukf"])
 def test_pieces_give_the_run_in_order(cli, solver, model_path, tmp_path, small_pieces):
     # 8000 rows in batches of 2500 (and 500), three pieces a batch: 6 seams, each between frames
     # a whole number of pitches apart (a fresh piece acquires near the layout's zero)
@@ -52,14 +52,17 @@ def test_pieces_give_the_run_in_order(cli, solver, model_path, tmp_path, small_p
     par = _estimate(cli, log, model_path, tmp_path / "p.parquet", *args, "--jobs", 3)
     assert np.abs(seq["x_mm"]).max() > 60  # the run leaves the first pitch: the seams must count
     assert seq["pieces"] is None and par["pieces"] == {"jobs": 3, "seams": 6, "solved_in_order": 0}
-    # nls converges to its tolerance from any warm start; GLSDC leans on its own
-    _same(seq, par, 2e-3 if solver == "nls" else 2e-2, 0.05)
+    # nls converges to its tolerance from any warm start; GLSDC leans on its own; a filter
+    # started afresh on the overlap has forgotten its start by the seam (its bandwidth at the
+    # default process noise is a few samples)
+    _same(seq, par, {"nls": 2e-3, "glsdc": 2e-2}.get(solver, 1e-4), 0.05)
     lg = read_log(log)
     e = np.hypot(par["x_mm"] - lg.reference["x_mm"], par["y_mm"] - lg.reference["y_mm"])
     assert e.max() < 0.2
 
 
-def test_pieces_on_the_crossed_matrix_keep_the_twin(cli, tmp_path, small_pieces):
+@pytest.mark.parametrize("solver", ["nls", "ukf"])
+def test_pieces_on_the_crossed_matrix_keep_the_twin(cli, tmp_path, small_pieces, solver):
     # look-alike twins 36 mm apart: each fresh piece may acquire either; the seam folds it
     lg = read_log(SD / "crossed_raster.parquet")
     write_log(tmp_path / "fit.parquet", lg.slice(slice(0, None, 3)))
@@ -67,7 +70,7 @@ def test_pieces_on_the_crossed_matrix_keep_the_twin(cli, tmp_path, small_pieces)
     res = cli("fit", tmp_path / "fit.parquet", "--terms", "full", "--harmonics", "1,3,5,7,9", "-o", model)
     assert res.exit_code == 0, res.output
     log = SD / "crossed_circle.parquet"
-    args = ["--dof", 3, "--batch-rows", 1000]
+    args = ["--dof", 3, "--batch-rows", 1000, "--solver", solver]
     seq = _estimate(cli, log, model, tmp_path / "s.parquet", *args, "--jobs", 1)
     par = _estimate(cli, log, model, tmp_path / "p.parquet", *args, "--jobs", 2)
     # the Fourier model alone leaves ~0.1 mm here and a loose heading: a fresh piece may

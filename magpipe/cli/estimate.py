@@ -80,7 +80,7 @@ def _progress_bar(quiet, label):
     default="auto",
     show_default=True,
     callback=lambda ctx, param, value: _jobs(value),
-    help="Threads for nls and glsdc: pieces of each batch solved at once and stitched at the "
+    help="Threads: pieces of each batch solved at once and stitched at the "
     "seams (auto: all cores on logs of 200k rows or more; 1: in order).",
 )
 @click.option(

@@ -8,7 +8,7 @@ import numpy as np
 from ..errors import InputError
 from . import common as C
 from .base import Solver
-from .kf_state import CARRY_SIZE, MODE_EKF, MODE_UKF
+from .kf_state import CARRY_SIZE, K_X, MODE_EKF, MODE_UKF
 from .kf_track import kf_track
 from .kf_work import kf_work
 
@@ -75,6 +75,11 @@ class _Kalman(Solver):
         return kalman_batch(
             self.mode, t_s, readings_v, inv_var, arrays, settings_arr, carry, out, rejected, events
         )
+
+    def shift_carry(self, carry, dx_mm, dy_mm):
+        """Move the state's position by (dx, dy) mm (its velocity and covariance stay)."""
+        carry[K_X] += dx_mm
+        carry[K_X + 1] += dy_mm
 
 
 class EKF(_Kalman):

@@ -368,7 +368,7 @@ def _count_rejected(rejected, w):
     return any_
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # pieces of a log solve on threads (magpipe.parallel)
 def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected, events, work):
     """Filter a batch of samples (EKF or UKF by ``mode``); fills ``out``, updates ``carry``.
 
