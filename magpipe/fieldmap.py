@@ -51,6 +51,9 @@ from .fieldmap_coverage import (
     Track,
     coverage_report,
     covered_cells,
+    far_cells,
+    holdout_block,
+    hole_distance,
     identifiability_report,
     largest_common_rectangle,
     place_rectangle,
@@ -63,6 +66,7 @@ from .fieldmap_lsq import (
     choose_smooth,
     curvature_penalty,
     design_rows,
+    fold_sets,
     pose_batches,
     ref_poses,
     solve_maps,
@@ -136,6 +140,12 @@ class FieldCalResult:
                     f"  sensor {sid}: {cov['hole_fraction']:.0%} of its swept area are holes "
                     f"({cov['hole_cells']} cells of {cov['cell_mm']:g} mm); {cov['map_fraction_short']:.0%} "
                     "of its map's cells hold too few samples (filled by the smoothing)"
+                    + (
+                        f"; {cov['hole_cells_flagged']} cells farther than {inf['hole_distance_mm']:.2g} mm "
+                        "from every sample flagged outside"
+                        if cov.get("hole_cells_flagged")
+                        else ""
+                    )
                 )
         for sid, p in inf.get("sensor_model", {}).items():
             lines.append(
@@ -168,6 +178,7 @@ def fit_field_map(
     model_path=None,
     fit_gain=True,
     fit_position=True,
+    holdout_block_mm="auto",
 ):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
@@ -263,7 +274,10 @@ def fit_field_map(
             gap_note = {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
             base = base.with_gap(z_run)
     spacing = [t.line_spacing() for t in tracks]
+    block_mm = holdout_block(spacing, hi - lo) if holdout_block_mm == "auto" else holdout_block_mm
     common = dict(
+        block_mm=block_mm,
+        tracks=tracks,
         smooth=smooth,
         min_count=int(min_count),
         path=path,
@@ -332,6 +346,8 @@ def _fit_at(
     n_rows,
     fit_position=False,
     physical=True,
+    block_mm=None,
+    tracks=None,
 ):
     """The maps at one knot spacing (passes 2 and 3 and the solve): a FieldCalResult."""
     from .field.model import model_fingerprint
@@ -381,12 +397,14 @@ def _fit_at(
         fit_gain and "x" in s.axes and "y" in s.axes and th_within[si] >= GAIN_MIN_THETA_RAD
         for si, s in enumerate(sensors)
     ]
-    nes = [[NormalEquations() for _ in s.axes] for s in sensors]
+    n_folds, train, test, train_n, test_n = fold_sets(block_mm)
+    every = tuple(range(n_folds))
+    nes = [[NormalEquations(n_folds) for _ in s.axes] for s in sensors]
     before_ss = np.zeros(len(lay.channels))
     before_n = np.zeros(len(lay.channels), dtype=np.int64)
     outside = np.zeros(n_s, dtype=np.int64)
     used = np.zeros(n_s, dtype=np.int64)
-    for poses, readings, held in pose_batches(source, path):
+    for poses, readings, fold_of in pose_batches(source, path, block_mm, sensors):
         pred, _ = base.predict(poses[:, 0], poses[:, 1], poses[:, 2])
         resid = readings - pred
         signal = readings - base.offset_v  # the gain column's regressor: what the gain scales
@@ -398,8 +416,8 @@ def _fit_at(
             used[si] += int(inside.sum())
             for ai, axis in enumerate(s.axes):
                 r = resid[:, col + ai]
-                for fold in (0, 1):
-                    sel = inside & np.isfinite(r) & (held == bool(fold))
+                for fold in every:
+                    sel = inside & np.isfinite(r) & (fold_of == fold)
                     if not sel.any():
                         continue
                     gcol = None
@@ -418,14 +436,19 @@ def _fit_at(
     coef = np.zeros((n_s, 3, shape[0], shape[1]))
     gain = np.ones(len(lay.channels))
     after_ss = np.zeros(len(lay.channels))
-    holdout_rms = {}
-    chosen, tried = {}, {}
+    holdout_rms, noise_rms = {}, {}
+    chosen, tried, head_smooth = {}, {}, {}
+    phys = [si for si, s in enumerate(sensors) if two_axis[si] and tuple(s.axes) == ("x", "y")]
+
+    def rms(ne, c, fs):
+        return float(np.sqrt(ne.ss(c, fs) / max(ne.n_rows(fs), 1)))
+
     col = 0
     for si, s in enumerate(sensors):
         n_ax, n_comp = len(s.axes), len(comps[si])
         n_map = shape[0] * shape[1] * n_comp
         n_coef = n_map + int(two_axis[si])
-        if any(ne.count[0] + ne.count[1] == 0 for ne in nes[si]):
+        if any(ne.n_rows() == 0 for ne in nes[si]):
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
         pen = curvature_penalty(shape[0], shape[1], n_comp)
         if two_axis[si]:  # the gain difference is not smoothed
@@ -433,27 +456,37 @@ def _fit_at(
 
             pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
         wts = weights[col : col + n_ax]
-        chosen[s.id], c_tr, trial = choose_smooth(nes[si], wts, pen, n_coef, smooth)
+        chosen[s.id], c_tr, trial = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train, held=test)
         if trial is not None:
             tried[s.id] = trial
-        c = solve_maps(nes[si], wts, pen, chosen[s.id], (0, 1), n_coef, x0=c_tr)
+        c = solve_maps(nes[si], wts, pen, chosen[s.id], every, n_coef, x0=c_tr)
+        c_n = c_tr if train_n == train else solve_maps(nes[si], wts, pen, chosen[s.id], train_n, n_coef, x0=c)
         for ai in range(n_ax):
             ne = nes[si][ai]
             after_ss[col + ai] = ne.ss(c)
-            holdout_rms[lay.channels[col + ai]] = float(np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
+            holdout_rms[lay.channels[col + ai]] = rms(ne, c_tr, test)
+            noise_rms[lay.channels[col + ai]] = rms(ne, c_n, test_n)
         if two_axis[si]:
             eps = float(c[n_map])
             for ai, axis in enumerate(s.axes):
                 gain[col + ai] = (
                     1.0 / (1.0 - eps) if axis == "x" else 1.0 / (1.0 + eps) if axis == "y" else 1.0
                 )
+        head_smooth[s.id] = chosen[s.id]
+        if physical and si in phys and train_n != train:
+            # the head's parameters are fitted with maps smoothed as every 5th sample held out
+            # says: the stretches' heavier smoothing biases the maps where they are well
+            # sampled, and the axes and tilts would take the bias
+            head_smooth[s.id], c_h, _ = choose_smooth(
+                nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n
+            )
+            c = solve_maps(nes[si], wts, pen, head_smooth[s.id], every, n_coef, x0=c_h)
         grid = c[:n_map].reshape(shape[0], shape[1], n_comp)
         for ci, j in enumerate(comps[si]):
             coef[si, j] = grid[:, :, ci]
         col += n_ax
 
     # the physical sensor model where the run turns enough to determine it
-    phys = [si for si, s in enumerate(sensors) if two_axis[si] and tuple(s.axes) == ("x", "y")]
     offset = np.array(base.offset_v, float)
     axis_rad = np.zeros((len(lay.channels), 2))
     sensor_off = np.zeros((n_s, 2))
@@ -466,16 +499,18 @@ def _fit_at(
             origin,
             shape,
             coef,
-            chosen,
+            head_smooth,
             weights,
             phys,
             path,
             smooth == "auto",
             fit_position,
+            block_mm,
+            chosen,
         )
         for si in phys:
             cx0 = lay.channels.index(f"{sensors[si].id}_x")
-            c_tr, sol = sols[si]
+            c_tr, sol, c_n = sols[si]
             sm = models[si]
             for ai in range(2):
                 o, g, delta, tau, _ = sm.channel(ai)
@@ -483,7 +518,8 @@ def _fit_at(
                 axis_rad[cx0 + ai] = delta, tau
                 ne = nes_p[si][ai]
                 after_ss[cx0 + ai] = ne.ss(sol)
-                holdout_rms[lay.channels[cx0 + ai]] = float(np.sqrt(ne.ss(c_tr, (1,)) / max(ne.count[1], 1)))
+                holdout_rms[lay.channels[cx0 + ai]] = rms(ne, c_tr, test)
+                noise_rms[lay.channels[cx0 + ai]] = rms(ne, c_n, test_n)
             sensor_off[si] = sm.p[6:8]
             names = SENSOR_PARAMS if fit_position else SENSOR_PARAMS[:6]
             sensor_params[sensors[si].id] = dict(zip(names, map(float, sm.p), strict=False))
@@ -496,6 +532,7 @@ def _fit_at(
         "grid_shape": [int(shape[0]), int(shape[1])],
         "penalty": "curvature: second differences along X and Y plus twice the mixed difference",
         "smooth": chosen,
+        "smooth_head_fit": head_smooth,
         "smooth_candidates": tried,
         "min_count": int(min_count),
         "source": str(path),
@@ -504,6 +541,8 @@ def _fit_at(
         "residual_rms_before_v": dict(zip(ch, map(float, rms_before), strict=True)),
         "residual_rms_after_v": dict(zip(ch, map(float, rms_after), strict=True)),
         "holdout_rms_v": holdout_rms,
+        "holdout_block_mm": None if block_mm is None else float(block_mm),
+        "holdout_rows_rms_v": noise_rms,
         "swept_mm": {
             s.id: {"x": [float(lo[si, 0]), float(hi[si, 0])], "y": [float(lo[si, 1]), float(hi[si, 1])]}
             for si, s in enumerate(sensors)
@@ -531,10 +570,26 @@ def _fit_at(
         f"each map falls smoothly to zero over {pad - 3} knots beyond its fitted grid and is zero "
         "over the last 3 (the plain model beyond); flagged outside from the fitted grid's edge"
     )
-    rmap = ResidualMap(step_mm=step, origin_mm=origin - pad * step, coef=taper_pad(coef, pad), info=info)
-    # the solvers' noise: the held-out residual (what the map does between the raster's
-    # lines), never less than the residual on the data it was fitted to
-    held = np.array([holdout_rms.get(c, np.nan) for c in ch])
+    # the cells too far from every sample (the run's holes): flagged outside, so the solvers
+    # weigh that sensor as off its map there rather than trust a map nothing determined
+    holes = None
+    if tracks is not None:
+        far_mm = hole_distance(base.gap_mm, step)
+        far = [far_cells(tracks[si], origin[si], step, w, h, far_mm) for si in range(n_s)]
+        for si, s in enumerate(sensors):
+            info["coverage"][s.id]["hole_cells_flagged"] = int(far[si].sum())
+        info["hole_distance_mm"] = far_mm
+        if any(f.any() for f in far):
+            holes = np.zeros((n_s, shape[0] + 2 * pad, shape[1] + 2 * pad), bool)
+            for si in range(n_s):
+                holes[si, pad : pad + w, pad : pad + h] = far[si]
+    rmap = ResidualMap(
+        step_mm=step, origin_mm=origin - pad * step, coef=taper_pad(coef, pad), info=info, holes=holes
+    )
+    # the solvers' noise: the residual of every 5th sample held out (what the map does next to
+    # its samples; the stretches held out for the choices are the harder case of its holes),
+    # never less than the residual on the data it was fitted to
+    held = np.array([noise_rms.get(c, np.nan) for c in ch])
     noise = np.where(before_n > 0, np.fmax(np.maximum(rms_after, 1e-9), held), base.noise_v)
     fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
     extra = {}

@@ -17,6 +17,12 @@ __all__ = [
     "MAX_KNOTS",
     "GAIN_MIN_THETA_RAD",
     "step_candidates",
+    "HOLDOUT_BLOCK_LINES",
+    "holdout_block",
+    "HOLE_GAP_FRACTION",
+    "HOLE_STEP_FRACTION",
+    "hole_distance",
+    "far_cells",
     "Track",
     "covered_cells",
     "largest_common_rectangle",
@@ -29,6 +35,11 @@ __all__ = [
 STEP_LADDER = (0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0, 5.6, 8.0)  # mm, about sqrt(2) apart
 MAX_KNOTS = 30_000  # knots per sensor map that auto may choose (the solve's memory and time)
 GAIN_MIN_THETA_RAD = np.deg2rad(1.0)  # fit a sensor's x/y gain ratio only above this spread
+HOLDOUT_BLOCK_LINES = 5.0  # a held-out stretch of track is this many line spacings long
+HOLE_GAP_FRACTION = 0.3  # a map cell whose centre lies farther than this many gaps, and than
+HOLE_STEP_FRACTION = 0.75  # this many knot steps, from every sample of its sensor is a hole:
+# flagged outside (the field's detail is about a gap wide; the spline bridges a gap of about
+# a knot step between samples)
 _CLOSE = 1  # cells of the closing that bridges gaps between raster lines
 _TRACK_MM = 0.2
 _TRACK_MAX = 400_000
@@ -50,6 +61,36 @@ def step_candidates(line_spacing_mm, gap_mm, extent_mm):
     if not out:
         out = [min(STEP_LADDER, key=lambda s: abs(np.log(s / coarse)))]
     return sorted(out, reverse=True)
+
+
+def holdout_block(line_spacing_mm, extent_mm):
+    """Length (mm of track) of the stretches held out for the smoothing and the knot spacing:
+    :data:`HOLDOUT_BLOCK_LINES` times the run's line spacing (so most held-out samples lie a
+    line spacing from the nearest training one, as a point between passes or in a hole does);
+    a tenth of the swept extent for a run without passes."""
+    ls = np.asarray(line_spacing_mm, float)
+    if np.isfinite(ls).any():
+        return HOLDOUT_BLOCK_LINES * float(np.nanmax(ls))
+    return 0.1 * float(np.max(np.asarray(extent_mm, float)))
+
+
+def hole_distance(gap_mm, step_mm):
+    """Distance (mm) from every sample beyond which a map cell's centre lies in a hole."""
+    return max(HOLE_GAP_FRACTION * float(gap_mm), HOLE_STEP_FRACTION * float(step_mm))
+
+
+def far_cells(track, origin, step, w, h, dist_mm):
+    """(w, h) bool: the cells of a fitted grid (cell (i, j) from ``origin + (i, j) step``)
+    whose centres lie farther than ``dist_mm`` from every point of the sensor's ``track``."""
+    from scipy.spatial import cKDTree
+
+    if not track.pts or w < 1 or h < 1:
+        return np.zeros((max(w, 0), max(h, 0)), bool)
+    pts = np.concatenate(track.pts)
+    ci, cj = np.meshgrid(np.arange(w), np.arange(h), indexing="ij")
+    centres = np.column_stack([origin[0] + (ci.ravel() + 0.5) * step, origin[1] + (cj.ravel() + 0.5) * step])
+    d, _ = cKDTree(pts).query(centres, k=1, distance_upper_bound=dist_mm)
+    return ~np.isfinite(d).reshape(w, h)
 
 
 class Track:

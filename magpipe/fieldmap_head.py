@@ -23,6 +23,7 @@ from .fieldmap_lsq import (
     NormalEquations,
     curvature_penalty,
     design_rows_weighted,
+    fold_sets,
     pose_batches,
     solve_maps_and_params,
 )
@@ -86,7 +87,9 @@ def _world(base, si, cz, qx, qy, rm):
     return f
 
 
-def _accumulate(source, base, step, origin, shape, coef, models, cz, which, path, fit_position):
+def _accumulate(
+    source, base, step, origin, shape, coef, models, cz, which, path, fit_position, block_mm=None
+):
     """Normal equations (two per sensor in ``which``) of the readings, linearized at the
     sensors' current parameters ``models`` and maps ``coef``: the maps' coefficients (whole)
     and the parameters' steps."""
@@ -94,8 +97,9 @@ def _accumulate(source, base, step, origin, shape, coef, models, cz, which, path
     ch0 = np.cumsum([0] + [len(s.axes) for s in sensors])
     rm = ResidualMap(step, origin, coef, {})
     hstep = 1e-3
-    nes = {si: [NormalEquations(), NormalEquations()] for si in which}
-    for poses, readings, held in pose_batches(source, path):
+    n_folds = fold_sets(block_mm)[0]
+    nes = {si: [NormalEquations(n_folds), NormalEquations(n_folds)] for si in which}
+    for poses, readings, fold_of in pose_batches(source, path, block_mm, sensors):
         c, s_ = np.cos(poses[:, 2]), np.sin(poses[:, 2])
         for si in which:
             sm, sen = models[si], sensors[si]
@@ -134,8 +138,8 @@ def _accumulate(source, base, step, origin, shape, coef, models, cz, which, path
                     extra[:, 7] = -dhx * s_ + dhy * c
                 fx = gu[0] * c - gu[1] * s_
                 fy = gu[0] * s_ + gu[1] * c
-                for fold in (0, 1):
-                    sel = inside & np.isfinite(y) & (held == bool(fold))
+                for fold in range(n_folds):
+                    sel = inside & np.isfinite(y) & (fold_of == fold)
                     if sel.any():
                         a = design_rows_weighted(
                             q[sel, 0], q[sel, 1], origin[si], step, shape, [fx[sel], fy[sel]], extra[sel]
@@ -157,14 +161,18 @@ def fit_sensor_model(
     path,
     auto_smooth=True,
     fit_position=False,
+    block_mm=None,
+    final_smooth=None,
 ):
     """Gauss-Newton of each two-axis sensor's physical model (``phys``: sensor indices)
     together with its maps, from the plain maps ``coef0``; returns (coef, models, normals of
-    the last pass, the last pass's solutions (training rows, all rows), the passes' parameters).
+    the last pass, the last pass's solutions (the choices' training rows, all rows, the noise's
+    training rows), the passes' parameters).
 
     A sensor stops at the pass whose step would no longer cut its held-out residual (by
-    :data:`PHYS_GAIN`), staying where the step before led; a last pass refits the maps alone
-    at the final parameters."""
+    :data:`PHYS_GAIN`; every 5th sample held out), staying where the step before led; a last
+    pass refits the maps alone at the final parameters, smoothed by ``final_smooth`` (the
+    maps' own choice, whole stretches of track held out; default ``smooth``)."""
     from .field.sensor_axes import laplace_z
 
     lay = base.layout
@@ -178,38 +186,48 @@ def fit_sensor_model(
     pen = curvature_penalty(shape[0], shape[1], 2)
     fitted = np.arange(len(SENSOR_PARAMS)) < (8 if fit_position else 6)
     history = []
+    n_folds, train, test, train_n, test_n = fold_sets(block_mm)
+    every = tuple(range(n_folds))
+    final_smooth = smooth if final_smooth is None else final_smooth
     best, done = {}, set()  # best: sensor -> the held-out score its last step predicted
 
-    def solve(nes_s, si, folds, free):
+    def solve(nes_s, si, folds, free, sm=smooth):
         wts = weights[ch0[si] : ch0[si] + 2]
-        return solve_maps_and_params(nes_s, wts, pen, smooth[sensors[si].id], folds, n_map, free)
+        return solve_maps_and_params(nes_s, wts, pen, sm[sensors[si].id], folds, n_map, free)
 
     for _ in range(PHYS_ITER):
         todo = [si for si in phys if si not in done]
         if not todo:
             break
-        nes = _accumulate(source, base, step, origin, shape, coef, models, cz, todo, path, fit_position)
+        nes = _accumulate(
+            source, base, step, origin, shape, coef, models, cz, todo, path, fit_position, block_mm
+        )
         for si in todo:
-            # the held-out residual of this pass's step (a solve on the training rows)
-            c_tr = solve(nes[si], si, (0,), fitted)
+            # the held-out residual of this pass's step (a solve on the training rows; every
+            # 5th sample held out, as the head's smoothing was chosen)
+            c_tr = solve(nes[si], si, train_n, fitted)
             wts = weights[ch0[si] : ch0[si] + 2]
-            score = sum(ne.ss(c_tr, (1,)) * w for ne, w in zip(nes[si], wts, strict=True))
+            score = sum(ne.ss(c_tr, test_n) * w for ne, w in zip(nes[si], wts, strict=True))
             if si in best and score >= PHYS_GAIN * best[si]:
                 done.add(si)  # this step would not help: stay where the last one led
                 continue
             best[si] = score
-            sol = solve(nes[si], si, (0, 1), fitted)
+            sol = solve(nes[si], si, every, fitted)
             grid = sol[:n_map].reshape(shape[0], shape[1], 2)
             coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
             models[si].p = models[si].p + sol[n_map:]
         history.append({sensors[si].id: models[si].p.tolist() for si in phys})
     # the maps alone at the final parameters (a step's maps were fitted before its move)
-    nes = _accumulate(source, base, step, origin, shape, coef, models, cz, phys, path, fit_position)
+    nes = _accumulate(source, base, step, origin, shape, coef, models, cz, phys, path, fit_position, block_mm)
     sols = {}
     none = np.zeros(len(SENSOR_PARAMS), bool)
     for si in phys:
-        c_tr, sol = solve(nes[si], si, (0,), none), solve(nes[si], si, (0, 1), none)
-        sols[si] = (c_tr, sol)
+        c_tr, sol = (
+            solve(nes[si], si, train, none, final_smooth),
+            solve(nes[si], si, every, none, final_smooth),
+        )
+        c_n = c_tr if train_n == train else solve(nes[si], si, train_n, none, final_smooth)
+        sols[si] = (c_tr, sol, c_n)
         grid = sol[:n_map].reshape(shape[0], shape[1], 2)
         coef[si, 0], coef[si, 1] = grid[:, :, 0], grid[:, :, 1]
     return coef, models, nes, sols, history

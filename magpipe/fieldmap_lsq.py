@@ -5,7 +5,8 @@ Each channel's readings (minus the plain model) are linear in its sensor's map c
 components, optionally the x/y gain column) and :func:`design_rows_weighted` (components
 scaled per sample, dense parameter columns) give the sparse rows; :class:`NormalEquations`
 accumulates A'A, A'r, r'r per channel over batches, apart for the training rows and the
-held-out ones (every :data:`HOLDOUT_EVERY`-th sample); :func:`solve_maps` and
+held-out ones (every :data:`HOLDOUT_EVERY`-th sample, or stretch of track:
+:func:`pose_batches`); :func:`solve_maps` and
 :func:`solve_maps_and_params` solve with the curvature penalty of :func:`curvature_penalty`,
 and :func:`choose_smooth` picks its weight by the held-out residual.
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
+from .field.basis import sensor_world_xy
 from .field.bspline import bspline3_weights, grid_cells
 from .io.log import log_batches
 
@@ -25,6 +27,7 @@ __all__ = [
     "batches",
     "ref_poses",
     "pose_batches",
+    "fold_sets",
     "curvature_penalty",
     "spline_terms",
     "design_rows",
@@ -58,16 +61,46 @@ def ref_poses(lg, path):
     return poses, np.all(np.isfinite(poses), axis=1)
 
 
-def pose_batches(source, path):
-    """(poses (n, 3), readings (n, C), held (n,) bool) of each batch's rows with a finite
-    reference pose; ``held``: the rows held out (every :data:`HOLDOUT_EVERY`-th of the log)."""
+def pose_batches(source, path, block_mm=None, sensors=None):
+    """(poses (n, 3), readings (n, C), fold (n,) int) of each batch's rows with a finite
+    reference pose; ``fold``: which rows are held out (see :func:`fold_sets`).
+
+    Without ``block_mm``, fold 1 is every :data:`HOLDOUT_EVERY`-th row of the log, fold 0 the
+    rest.  With it, bit 0 of the fold holds out whole stretches of track: the path is cut
+    into blocks ``block_mm`` long (the farthest of the ``sensors``' world points' path, so a
+    turn counts at the sensors' lever arm) and every :data:`HOLDOUT_EVERY`-th block is held
+    out, so the held-out residual is the map's between passes and across the run's holes,
+    not next to a training sample; bit 1 holds out every :data:`HOLDOUT_EVERY`-th row (the
+    map's error next to its samples: the solvers' noise).
+    """
     row0 = 0
+    arc, last = 0.0, None
     for lg in batches(source):
         poses, ok = ref_poses(lg, path)
         idx = np.arange(row0, row0 + len(lg))
         row0 += len(lg)
-        if ok.any():
-            yield poses[ok], lg.readings_v[ok], idx[ok] % HOLDOUT_EVERY == 2
+        if not ok.any():
+            continue
+        p = poses[ok]
+        row = (idx[ok] % HOLDOUT_EVERY == 2).astype(np.int64)
+        if block_mm is None:
+            fold = row
+        else:
+            pts = np.stack([sensor_world_xy(p, s.x_mm, s.y_mm) for s in sensors], axis=1)  # (n, S, 2)
+            prev = pts[:1] if last is None else last[None]
+            seg = np.linalg.norm(np.diff(np.concatenate([prev, pts]), axis=0), axis=2).max(axis=1)
+            s_row = arc + np.cumsum(seg)
+            arc, last = float(s_row[-1]), pts[-1].copy()
+            fold = (np.floor(s_row / block_mm).astype(np.int64) % HOLDOUT_EVERY == 2) + 2 * row
+        yield p, lg.readings_v[ok], fold
+
+
+def fold_sets(block_mm):
+    """(the number of folds, the choice's training folds, its held-out folds, the noise's
+    training folds, its held-out folds) of :func:`pose_batches` with or without blocks."""
+    if block_mm is None:
+        return 2, (0,), (1,), (0,), (1,)
+    return 4, (0, 2), (1, 3), (0, 1), (2, 3)
 
 
 def curvature_penalty(gx, gy, n_comp):
@@ -151,11 +184,11 @@ def design_rows_weighted(px, py, origin, step, shape, factors, extra):
 class NormalEquations:
     """Accumulated normal equations of one channel, for the training and held-out rows."""
 
-    def __init__(self):
-        self.n = [None, None]  # A'A
-        self.b = [None, None]  # A'r
-        self.rr = [0.0, 0.0]  # r'r
-        self.count = [0, 0]
+    def __init__(self, n_folds=2):
+        self.n = [None] * n_folds  # A'A
+        self.b = [None] * n_folds  # A'r
+        self.rr = [0.0] * n_folds  # r'r
+        self.count = [0] * n_folds
 
     def add(self, a, r, fold):
         ata, atr = (a.T @ a).tocsc(), a.T @ r
@@ -164,13 +197,17 @@ class NormalEquations:
         self.rr[fold] += float(r @ r)
         self.count[fold] += len(r)
 
-    def ss(self, c, folds=(0, 1)):
-        """Residual sum of squares of coefficients c over the given folds."""
+    def ss(self, c, folds=None):
+        """Residual sum of squares of coefficients c over the given folds (None: all)."""
         out = 0.0
-        for f in folds:
+        for f in range(len(self.n)) if folds is None else folds:
             if self.n[f] is not None:
                 out += self.rr[f] - 2.0 * float(c @ self.b[f]) + float(c @ (self.n[f] @ c))
         return max(out, 0.0)
+
+    def n_rows(self, folds=None):
+        """Rows in the given folds (None: all)."""
+        return sum(self.count[f] for f in (range(len(self.count)) if folds is None else folds))
 
     def total(self, folds, w):
         """(w A'A, w A'r) summed over folds (None when no rows)."""
@@ -240,16 +277,17 @@ def solve_maps_and_params(nes_s, wts, pen, smooth, folds, n_map, free):
     return out
 
 
-def choose_smooth(nes_s, wts, pen, n_coef, smooth, x0=None):
+def choose_smooth(nes_s, wts, pen, n_coef, smooth, x0=None, train=(0,), held=(1,)):
     """(smoothing, coefficients on the training rows, the candidates' held-out residuals or
-    None): ``smooth`` as given, or for ``auto`` the candidate with the least held-out residual."""
+    None): ``smooth`` as given, or for ``auto`` the candidate with the least held-out residual
+    (fitted on the folds ``train``, scored on the folds ``held``)."""
     if smooth != "auto":
-        return smooth, solve_maps(nes_s, wts, pen, smooth, (0,), n_coef, x0=x0), None
-    n_ho = sum(ne.count[1] for ne in nes_s)
+        return smooth, solve_maps(nes_s, wts, pen, smooth, train, n_coef, x0=x0), None
+    n_ho = sum(ne.n_rows(held) for ne in nes_s)
 
     def held_out(cand, x0):
-        c = solve_maps(nes_s, wts, pen, cand, (0,), n_coef, x0=x0)
-        ss = sum(wt * ne.ss(c, (1,)) for ne, wt in zip(nes_s, wts, strict=True))
+        c = solve_maps(nes_s, wts, pen, cand, train, n_coef, x0=x0)
+        ss = sum(wt * ne.ss(c, held) for ne, wt in zip(nes_s, wts, strict=True))
         return float(np.sqrt(ss / max(n_ho, 1) / np.mean(wts))), c
 
     trial = {}

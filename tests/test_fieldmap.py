@@ -13,6 +13,7 @@ from magpipe.errors import InputError, ModelError
 from magpipe.estimate import estimate_log
 from magpipe.field.basis import sensor_world_xy
 from magpipe.field.bspline import bspline3_weights, residual_field_v
+from magpipe.field.kernels import predict_many
 from magpipe.field.model import FieldModel, ResidualMap, load_model, model_fingerprint
 from magpipe.fieldmap import calibrate_field, fit_field_map
 from magpipe.fit import fit_log
@@ -110,6 +111,32 @@ def test_numpy_map_matches_the_kernel():
         assert np.all(f[~inside] == 0)
 
 
+def test_holes_are_outside_in_the_kernel_and_its_twin():
+    """Cells marked as holes: the kernel flags a sensor there (outside), as residual_field_v
+    says; the map's values are the same as without holes."""
+    lay = load_layout("kawato3")
+    m = default_truth_model(lay)
+    rng = np.random.default_rng(4)
+    centres = np.array([[s.x_mm, s.y_mm] for s in lay.sensors])
+    coef = rng.standard_normal((3, 3, 14, 12)) * 0.01
+    holes = np.zeros((3, 14, 12), bool)
+    holes[:, 3:11, 3:9] = rng.random((3, 8, 6)) < 0.3  # inside the fitted grid (pad 0)
+    rm = ResidualMap(2.5, centres - 15.0, coef, {}, holes)
+    only_map = replace(m, coef=np.zeros_like(m.coef), offset_v=np.zeros(6), residual_map=rm)
+    plain_map = replace(only_map, residual_map=replace(rm, holes=None))
+    poses = np.stack([rng.uniform(-5, 5, 4000), rng.uniform(-5, 5, 4000), rng.uniform(-0.05, 0.05, 4000)], 1)
+    n_c = len(lay.channels)
+    h, jac, out = np.zeros((4000, n_c)), np.zeros((4000, n_c, 3)), np.zeros((4000, 3), np.int64)
+    predict_many(poses, *only_map.arrays(), h, jac, out)
+    assert np.array_equal(h, plain_map.predict(*poses.T)[0])
+    for si, sen in enumerate(lay.sensors):
+        pw = sensor_world_xy(poses, sen.x_mm, sen.y_mm)
+        _, inside = residual_field_v(rm, si, pw[:, 0], pw[:, 1])
+        _, inside_plain = residual_field_v(plain_map.residual_map, si, pw[:, 0], pw[:, 1])
+        assert np.array_equal(out[:, si] != 0, ~inside)
+        assert 0.05 < (inside_plain & ~inside).mean() < 0.5  # some poses fall in holes
+
+
 def test_field_map_brings_another_run_within_the_bound(runs):
     """Done when: raster calibration, a different run with rotation, <= 1.5x the CRLB RMS."""
     test, truth = runs["test"], runs["truth"]
@@ -138,9 +165,11 @@ def test_map_info_and_noise(runs):
     for ch in model.channels:
         assert info["residual_rms_before_v"][ch] > 4 * NOISE_V  # the distortion left by the fit
         assert 0.9 * NOISE_V < info["residual_rms_after_v"][ch] < 1.1 * NOISE_V
-        assert 0.9 * NOISE_V < info["holdout_rms_v"][ch] < 1.1 * NOISE_V
-    # the solvers' noise is the held-out residual, never below the fitted one
-    expect = [max(info["residual_rms_after_v"][c], info["holdout_rms_v"][c]) for c in model.channels]
+        assert 0.9 * NOISE_V < info["holdout_rows_rms_v"][ch] < 1.1 * NOISE_V
+        # whole stretches of track held out: the map between the raster's lines
+        assert 0.9 * NOISE_V < info["holdout_rms_v"][ch] < 1.5 * NOISE_V
+    # the solvers' noise is the residual of every 5th sample held out, never below the fitted one
+    expect = [max(info["residual_rms_after_v"][c], info["holdout_rows_rms_v"][c]) for c in model.channels]
     assert np.allclose(model.noise_v, expect)
     for sid, m in info["mapped_mm"].items():  # the maps lie inside what each sensor swept
         sw = info["swept_mm"][sid]
@@ -179,6 +208,9 @@ def test_model_with_map_round_trips(runs, tmp_path):
     assert np.array_equal(rb.origin_mm, rm.origin_mm)
     assert np.array_equal(rb.coef, rm.coef)
     assert rb.info == rm.info
+    assert (rb.holes is None) == (rm.holes is None)
+    if rm.holes is not None:
+        assert np.array_equal(rb.holes, rm.holes)
     assert model_fingerprint(back) == model_fingerprint(model)
     poses = runs["test"].ref_pose()[::500]
     assert np.array_equal(back.predict(*poses.T)[0], model.predict(*poses.T)[0])

@@ -43,7 +43,8 @@ def residual_field_v(rmap, sensor_index, px_mm, py_mm):
     """World field (N, 3) in V of one sensor's residual map at world points, and inside (N,).
 
     Zero where a point lies beyond the map's grid (as the kernels do: no correction there);
-    ``inside`` is False there and in the map's taper band (where the kernels flag it).
+    ``inside`` is False there, in the map's taper band and in its holes (where the kernels
+    flag it).
     The numpy twin of the map part of :func:`magpipe.field.kernels.predict`.
     """
     coef = np.asarray(rmap.coef[sensor_index], float)  # (3, Gx, Gy)
@@ -59,6 +60,9 @@ def residual_field_v(rmap, sensor_index, px_mm, py_mm):
     pad = int(rmap.info.get("margin_knots", 0))
     inner = np.array(coef.shape[1:]) - 2 * pad
     *_, inside = grid_cells(px_mm, py_mm, origin + pad * step, step, inner)
+    holes = getattr(rmap, "holes", None)
+    if holes is not None:  # cells the calibration found too far from its samples
+        inside &= ~np.asarray(holes[sensor_index], bool)[iu, iv]
     return out, inside
 
 

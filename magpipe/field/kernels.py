@@ -24,7 +24,8 @@ errors, which make the readings depend on theta in a way no world-frame field ca
 
 An optional residual map per sensor and component (a uniform cubic B-spline over
 world X, Y) adds to ``F_sj`` where it is defined (calibrated field models); ``outside`` flags
-a sensor beyond the fitted grid (``map_shape``), inside the taper band around it too.
+a sensor beyond the fitted grid (``map_shape``), inside the taper band around it too, and in
+a cell the calibration marked as a hole (a 4th plane of ``map_coef``, 1 there).
 """
 
 from __future__ import annotations
@@ -315,6 +316,8 @@ def _field(
             by = (gy - map_shape[si, 1]) // 2
             if iu < bx or iv < by or iu + 3 >= bx + map_shape[si, 0] or iv + 3 >= by + map_shape[si, 1]:
                 outside[si] = 1
+            elif map_coef.shape[1] > 3 and map_coef[si, 3, iu, iv] > 0.5:
+                outside[si] = 1  # a cell of the fitted grid too far from the run's samples
             if iu >= 0 and iv >= 0 and iu + 3 < gx and iv + 3 < gy:
                 u0, u1, u2, u3, du0, du1, du2, du3 = _bspline3(gu - iu)
                 v0, v1, v2, v3, dv0, dv1, dv2, dv3 = _bspline3(gv - iv)

@@ -84,6 +84,7 @@ class ResidualMap:
     origin_mm: np.ndarray  # (S, 2) world position of coefficient [0, 0]'s knot
     coef: np.ndarray  # (S, 3, Gx, Gy) V
     info: dict = field(default_factory=dict)
+    holes: np.ndarray | None = None  # (S, Gx, Gy) bool: cells too far from the run's samples
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,9 @@ class FieldModel:
         else:
             rm = self.residual_map
             mc = np.ascontiguousarray(rm.coef, dtype=np.float64)
+            if rm.holes is not None and np.any(rm.holes):  # a 4th plane: cells flagged outside
+                holes = np.asarray(rm.holes, np.float64)[:, None]
+                mc = np.ascontiguousarray(np.concatenate([mc, holes], axis=1))
             mo = np.ascontiguousarray(rm.origin_mm, dtype=np.float64)
             step = float(rm.step_mm)
             # the fitted grid inside the taper band (see magpipe.fieldmap): flagged outside it
@@ -348,6 +352,11 @@ class FieldModel:
                         "origin_mm": rm.origin_mm[si].tolist(),
                         "coef_v": {AXES[j]: rm.coef[si, j].tolist() for j in world_components(s.axes)},
                     }
+                    | (
+                        {"holes": np.argwhere(rm.holes[si]).tolist()}
+                        if rm.holes is not None and np.any(rm.holes)
+                        else {}
+                    )
                     for si, s in enumerate(lay.sensors)
                 },
             }
@@ -439,7 +448,16 @@ def _residual_map(doc, lay, path):
         grids.append(g)
     if len({g.shape for g in grids}) != 1:
         raise FormatError("residual_map: sensors' grids differ in shape", path=path)
-    return ResidualMap(float(rd["step_mm"]), origin, np.stack(grids), rd.get("info", {}))
+    coef = np.stack(grids)
+    holes = None
+    if any(rd["sensors"][s.id].get("holes") for s in lay.sensors):
+        holes = np.zeros((len(lay.sensors),) + coef.shape[2:], bool)
+        for si, s in enumerate(lay.sensors):
+            ij = np.asarray(rd["sensors"][s.id].get("holes") or np.zeros((0, 2)), np.int64).reshape(-1, 2)
+            if len(ij) and (ij.min() < 0 or np.any(ij.max(0) >= coef.shape[2:])):
+                raise FormatError(f"residual_map: sensor {s.id}'s holes lie off its grid", path=path)
+            holes[si, ij[:, 0], ij[:, 1]] = True
+    return ResidualMap(float(rd["step_mm"]), origin, coef, rd.get("info", {}), holes)
 
 
 def _dense_form(terms, coef, harmonics):
