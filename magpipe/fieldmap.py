@@ -298,7 +298,13 @@ def fit_field_map(
                 r = _fit_at(source, base, st, **{**common, "physical": False})
             except ModelError:  # too fine for the run's coverage
                 break
-            tried.append({"step_mm": st, "holdout_rms_v": r.info["holdout_score_v"]})
+            tried.append(
+                {
+                    "step_mm": st,
+                    "holdout_rms_v": r.info["holdout_score_v"],
+                    "holdout_rows_rms_v": r.info["holdout_rows_score_v"],
+                }
+            )
             if res is None or r.info["holdout_score_v"] < res.info["holdout_score_v"]:
                 better = res is None or r.info["holdout_score_v"] < STEP_GAIN * res.info["holdout_score_v"]
                 res = r
@@ -437,7 +443,7 @@ def _fit_at(
     gain = np.ones(len(lay.channels))
     after_ss = np.zeros(len(lay.channels))
     holdout_rms, noise_rms = {}, {}
-    chosen, tried, head_smooth = {}, {}, {}
+    chosen, tried, head_smooth, tried_rows = {}, {}, {}, {}
     phys = [si for si, s in enumerate(sensors) if two_axis[si] and tuple(s.axes) == ("x", "y")]
 
     def rms(ne, c, fs):
@@ -459,6 +465,16 @@ def _fit_at(
         chosen[s.id], c_tr, trial = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train, held=test)
         if trial is not None:
             tried[s.id] = trial
+        smooth_n = chosen[s.id]
+        if smooth == "auto" and train_n != train:
+            # every 5th sample held out chooses too: the maps take the heavier of the two
+            # choices (the stretches alone can choose a lighter smoothing that leaves the
+            # maps' noise where they are well sampled)
+            smooth_n, c_h, trial_n = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n)
+            tried_rows[s.id] = trial_n
+            if smooth_n > chosen[s.id]:
+                chosen[s.id] = smooth_n
+                c_tr = solve_maps(nes[si], wts, pen, smooth_n, train, n_coef, x0=c_tr)
         c = solve_maps(nes[si], wts, pen, chosen[s.id], every, n_coef, x0=c_tr)
         c_n = c_tr if train_n == train else solve_maps(nes[si], wts, pen, chosen[s.id], train_n, n_coef, x0=c)
         for ai in range(n_ax):
@@ -477,9 +493,9 @@ def _fit_at(
             # the head's parameters are fitted with maps smoothed as every 5th sample held out
             # says: the stretches' heavier smoothing biases the maps where they are well
             # sampled, and the axes and tilts would take the bias
-            head_smooth[s.id], c_h, _ = choose_smooth(
-                nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n
-            )
+            if smooth != "auto":
+                smooth_n, c_h, _ = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n)
+            head_smooth[s.id] = smooth_n
             c = solve_maps(nes[si], wts, pen, head_smooth[s.id], every, n_coef, x0=c_h)
         grid = c[:n_map].reshape(shape[0], shape[1], n_comp)
         for ci, j in enumerate(comps[si]):
@@ -534,6 +550,7 @@ def _fit_at(
         "smooth": chosen,
         "smooth_head_fit": head_smooth,
         "smooth_candidates": tried,
+        "smooth_candidates_rows": tried_rows,
         "min_count": int(min_count),
         "source": str(path),
         "base_model": {"path": str(model_path), "fingerprint": model_fingerprint(base)},
@@ -564,6 +581,7 @@ def _fit_at(
     }
     info["physical_possible"] = bool(phys) and not physical
     info["holdout_score_v"] = float(np.sqrt(np.mean([v**2 for v in holdout_rms.values()])))
+    info["holdout_rows_score_v"] = float(np.sqrt(np.mean([v**2 for v in noise_rms.values()])))
     pad = taper_knots(step)
     info["margin_knots"] = pad
     info["taper"] = (
