@@ -38,39 +38,30 @@ runs the passes over the log and assembles the model.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import NamedTuple
 
 import numpy as np
 
 from .errors import InputError, ModelError
-from .field.basis import sensor_world_xy
-from .field.bspline import grid_cells, residual_field_v, taper_knots, taper_pad
-from .field.model import FieldModel, ResidualMap, load_model
-from .field.model import world_components as _world_components
+from .field.bspline import residual_field_v, taper_knots, taper_pad
+from .field.model import FieldModel, ResidualMap, load_model, world_components
 from .fieldmap_coverage import (
     GAIN_MIN_THETA_RAD,
-    Track,
     coverage_report,
-    covered_cells,
     far_cells,
     holdout_block,
     hole_distance,
     identifiability_report,
-    largest_common_rectangle,
-    place_rectangle,
     step_candidates,
 )
 from .fieldmap_head import SENSOR_PARAMS, fit_sensor_model
 from .fieldmap_lsq import (
-    NormalEquations,
-    batches,
     choose_smooth,
     curvature_penalty,
-    design_rows,
     fold_sets,
-    pose_batches,
-    ref_poses,
     solve_maps,
 )
+from .fieldmap_passes import cell_grid, normal_equations, sweep_extent
 from .io.log import Log
 
 __all__ = [
@@ -214,7 +205,6 @@ def fit_field_map(
     (the plain model beyond): a pose leaving the maps moves its estimate smoothly, never
     by a jump; the solvers flag it (``F_OUTSIDE_MAP``) from the band's inner edge on.
     """
-    from .field.model import check_model_fits_log
 
     path = path if path is not None else ("<log>" if isinstance(source, Log) else str(source))
     model_path = model_path if model_path is not None else "<model>"
@@ -234,59 +224,19 @@ def fit_field_map(
     if int(min_count) < 1:
         raise InputError(f"min count must be at least 1; got {min_count}")
     sensors = base.layout.sensors
-    n_s = len(sensors)
-
-    # pass 1: the world extent each sensor swept, the log's gap, the tracks' line spacing
-    lo = np.full((n_s, 2), np.inf)
-    hi = np.full((n_s, 2), -np.inf)
-    tracks = [Track() for _ in sensors]
-    z_lo, z_hi = np.inf, -np.inf
-    n_rows = 0
-    for lg in batches(source):
-        if n_rows == 0:
-            check_model_fits_log(base, lg.layout, path, model_path)
-        poses, ok = ref_poses(lg, path)
-        n_rows += len(lg)
-        z = lg.reference.get("z_mm")
-        if z is not None and np.isfinite(z[ok]).any():
-            z_lo, z_hi = min(z_lo, float(np.nanmin(z[ok]))), max(z_hi, float(np.nanmax(z[ok])))
-        for si, s in enumerate(sensors):
-            pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
-            if len(pw):
-                lo[si] = np.minimum(lo[si], pw.min(0))
-                hi[si] = np.maximum(hi[si], pw.max(0))
-                tracks[si].add(pw)
-    if n_rows == 0:
-        raise InputError("the log has no samples", path=path)
-    if not np.all(np.isfinite(lo)):
-        raise InputError("the log has no sample with a finite reference pose", path=path)
-    gap_note = None
-    if np.isfinite(z_lo):
-        if z_hi - z_lo > GAP_TOL_MM:
-            raise InputError(
-                f"the log's gap z_mm varies from {z_lo:g} to {z_hi:g} mm; a field map holds at "
-                "one gap: calibrate on a run at a constant gap",
-                path=path,
-                column="z_mm",
-            )
-        z_run = 0.5 * (z_lo + z_hi)
-        if abs(z_run - base.gap_mm) > GAP_TOL_MM:
-            gap_note = {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
-            base = base.with_gap(z_run)
+    ext = sweep_extent(source, base, path, model_path)
+    lo, hi, tracks = ext.lo, ext.hi, ext.tracks
+    base, gap_note = _at_run_gap(base, ext.z_lo, ext.z_hi, path)
     spacing = [t.line_spacing() for t in tracks]
     block_mm = holdout_block(spacing, hi - lo) if holdout_block_mm == "auto" else holdout_block_mm
     common = dict(
+        ext=ext,
         block_mm=block_mm,
-        tracks=tracks,
         smooth=smooth,
         min_count=int(min_count),
         path=path,
-        model_path=model_path,
         fit_gain=fit_gain,
         fit_position=fit_position,
-        lo=lo,
-        hi=hi,
-        n_rows=n_rows,
     )
     if not auto_step:
         res = _fit_at(source, base, step, **common)
@@ -332,110 +282,53 @@ def fit_field_map(
             "chosen_mm": float(res.info["step_mm"]),
         }
     res.info.pop("physical_possible", None)
+    res.info["base_model"] = {"path": str(model_path), **res.info["base_model"]}
     if gap_note is not None:
         res.info["gap_moved"] = gap_note
     return res
 
 
+def _at_run_gap(base, z_lo, z_hi, path):
+    """(model, note): ``base`` moved to the log's constant gap where its reference has one
+    other than the model's (the maps hold at the log's gap); a varying gap is refused."""
+    if not np.isfinite(z_lo):
+        return base, None
+    if z_hi - z_lo > GAP_TOL_MM:
+        raise InputError(
+            f"the log's gap z_mm varies from {z_lo:g} to {z_hi:g} mm; a field map holds at "
+            "one gap: calibrate on a run at a constant gap",
+            path=path,
+            column="z_mm",
+        )
+    z_run = 0.5 * (z_lo + z_hi)
+    if abs(z_run - base.gap_mm) <= GAP_TOL_MM:
+        return base, None
+    return base.with_gap(z_run), {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
+
+
 def _fit_at(
-    source,
-    base,
-    step,
-    *,
-    smooth,
-    min_count,
-    path,
-    model_path,
-    fit_gain,
-    lo,
-    hi,
-    n_rows,
-    fit_position=False,
-    physical=True,
-    block_mm=None,
-    tracks=None,
+    source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm, physical=True
 ):
-    """The maps at one knot spacing (passes 2 and 3 and the solve): a FieldCalResult."""
+    """The maps at one knot spacing (passes 2 and 3 and the solve) over the run's extent
+    ``ext`` (pass 1, :class:`~magpipe.fieldmap_passes.Extent`): a FieldCalResult."""
     from .field.model import model_fingerprint
 
+    lo, hi, tracks, n_rows = ext.lo, ext.hi, ext.tracks, ext.n_rows
     lay = base.layout
     sensors = lay.sensors
     n_s = len(sensors)
 
-    # pass 2: samples per cell (cells aligned to multiples of the step in world X, Y)
-    c0 = np.floor(lo / step).astype(np.int64)
-    ncell = np.floor(hi / step).astype(np.int64) - c0 + 1
-    counts = [np.zeros(tuple(ncell[si]), dtype=np.int64) for si in range(n_s)]
-    th_sum = [np.zeros(tuple(ncell[si])) for si in range(n_s)]
-    th_sq = [np.zeros(tuple(ncell[si])) for si in range(n_s)]
-    for lg in batches(source):
-        poses, ok = ref_poses(lg, path)
-        for si, s in enumerate(sensors):
-            pw = sensor_world_xy(poses[ok], s.x_mm, s.y_mm)
-            ij = np.floor(pw / step).astype(np.int64) - c0[si]
-            np.add.at(counts[si], (ij[:, 0], ij[:, 1]), 1)
-            np.add.at(th_sum[si], (ij[:, 0], ij[:, 1]), poses[ok, 2])
-            np.add.at(th_sq[si], (ij[:, 0], ij[:, 1]), poses[ok, 2] ** 2)
-    # the heading's spread within a cell, pooled: a gain ratio needs each point seen at
-    # several headings (else the map absorbs its effect and the ratio is not determined)
-    th_within = np.zeros(n_s)
-    for si in range(n_s):
-        n = counts[si]
-        ss = th_sq[si] - np.where(n > 0, th_sum[si] ** 2 / np.maximum(n, 1), 0.0)
-        th_within[si] = np.sqrt(max(ss[n > 1].sum(), 0.0) / max(int((n[n > 1] - 1).sum()), 1))
-    masks = [covered_cells(c, int(min_count)) for c in counts]
-    w, h = largest_common_rectangle(masks)
-    if w < 1 or h < 1:
-        raise ModelError(
-            f"no {step:g} mm cell holds {min_count} samples of every sensor: the "
-            "run is too sparse for a field map at this step",
-            path=path,
-        )
-    shape = (w + 3, h + 3)
-    origin = np.zeros((n_s, 2))
-    for si in range(n_s):
-        i, j = place_rectangle(masks[si], counts[si], w, h)
-        origin[si] = (c0[si] + np.array([i, j])) * step
-
-    # pass 3: normal equations per channel, training and held-out rows
-    comps = [_world_components(s.axes) for s in sensors]
+    cells = cell_grid(source, sensors, lo, hi, step, min_count, path)
+    c0, counts, masks, th_within, w, h, shape, origin = cells
+    comps = [world_components(s.axes) for s in sensors]
     two_axis = [
         fit_gain and "x" in s.axes and "y" in s.axes and th_within[si] >= GAIN_MIN_THETA_RAD
         for si, s in enumerate(sensors)
     ]
     n_folds, train, test, train_n, test_n = fold_sets(block_mm)
     every = tuple(range(n_folds))
-    nes = [[NormalEquations(n_folds) for _ in s.axes] for s in sensors]
-    before_ss = np.zeros(len(lay.channels))
-    before_n = np.zeros(len(lay.channels), dtype=np.int64)
-    outside = np.zeros(n_s, dtype=np.int64)
-    used = np.zeros(n_s, dtype=np.int64)
-    for poses, readings, fold_of in pose_batches(source, path, block_mm, sensors):
-        pred, _ = base.predict(poses[:, 0], poses[:, 1], poses[:, 2])
-        resid = readings - pred
-        signal = readings - base.offset_v  # the gain column's regressor: what the gain scales
-        col = 0
-        for si, s in enumerate(sensors):
-            pw = sensor_world_xy(poses, s.x_mm, s.y_mm)
-            *_, inside = grid_cells(pw[:, 0], pw[:, 1], origin[si], step, shape)
-            outside[si] += int((~inside).sum())
-            used[si] += int(inside.sum())
-            for ai, axis in enumerate(s.axes):
-                r = resid[:, col + ai]
-                for fold in every:
-                    sel = inside & np.isfinite(r) & (fold_of == fold)
-                    if not sel.any():
-                        continue
-                    gcol = None
-                    if two_axis[si]:
-                        gcol = (1.0 if axis == "x" else -1.0) * signal[sel, col + ai]
-                    a = design_rows(
-                        pw[sel, 0], pw[sel, 1], poses[sel, 2], origin[si], step, shape, comps[si], axis, gcol
-                    )
-                    nes[si][ai].add(a, r[sel], fold)
-                    before_ss[col + ai] += float(r[sel] @ r[sel])
-                    before_n[col + ai] += int(sel.sum())
-            col += len(s.axes)
+    sums = normal_equations(source, base, cells, step, comps, two_axis, n_folds, block_mm, path)
+    nes, before_ss, before_n, outside, used = sums
 
     # solve per sensor, the smoothing chosen by held-out residual
     weights = 1.0 / np.asarray(base.noise_v, float) ** 2
@@ -446,99 +339,57 @@ def _fit_at(
     chosen, tried, head_smooth, tried_rows = {}, {}, {}, {}
     phys = [si for si, s in enumerate(sensors) if two_axis[si] and tuple(s.axes) == ("x", "y")]
 
-    def rms(ne, c, fs):
-        return float(np.sqrt(ne.ss(c, fs) / max(ne.n_rows(fs), 1)))
-
+    folds = (train, test, train_n, test_n, every)
     col = 0
     for si, s in enumerate(sensors):
         n_ax, n_comp = len(s.axes), len(comps[si])
         n_map = shape[0] * shape[1] * n_comp
-        n_coef = n_map + int(two_axis[si])
         if any(ne.n_rows() == 0 for ne in nes[si]):
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
-        pen = curvature_penalty(shape[0], shape[1], n_comp)
-        if two_axis[si]:  # the gain difference is not smoothed
-            import scipy.sparse as sp
-
-            pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
         wts = weights[col : col + n_ax]
-        chosen[s.id], c_tr, trial = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train, held=test)
-        if trial is not None:
-            tried[s.id] = trial
-        smooth_n = chosen[s.id]
-        if smooth == "auto" and train_n != train:
-            # every 5th sample held out chooses too: the maps take the heavier of the two
-            # choices (the stretches alone can choose a lighter smoothing that leaves the
-            # maps' noise where they are well sampled)
-            smooth_n, c_h, trial_n = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n)
-            tried_rows[s.id] = trial_n
-            if smooth_n > chosen[s.id]:
-                chosen[s.id] = smooth_n
-                c_tr = solve_maps(nes[si], wts, pen, smooth_n, train, n_coef, x0=c_tr)
-        c = solve_maps(nes[si], wts, pen, chosen[s.id], every, n_coef, x0=c_tr)
-        c_n = c_tr if train_n == train else solve_maps(nes[si], wts, pen, chosen[s.id], train_n, n_coef, x0=c)
+        head = physical and si in phys
+        sol = _solve_sensor(nes[si], wts, (shape, n_comp, two_axis[si]), smooth, folds, head)
+        chosen[s.id], head_smooth[s.id] = sol.smooth, sol.head_smooth
+        if sol.trial is not None:
+            tried[s.id] = sol.trial
+        if sol.trial_rows is not None:
+            tried_rows[s.id] = sol.trial_rows
         for ai in range(n_ax):
             ne = nes[si][ai]
-            after_ss[col + ai] = ne.ss(c)
-            holdout_rms[lay.channels[col + ai]] = rms(ne, c_tr, test)
-            noise_rms[lay.channels[col + ai]] = rms(ne, c_n, test_n)
+            after_ss[col + ai] = ne.ss(sol.c_all)
+            holdout_rms[lay.channels[col + ai]] = _rms(ne, sol.c_tr, test)
+            noise_rms[lay.channels[col + ai]] = _rms(ne, sol.c_n, test_n)
         if two_axis[si]:
-            eps = float(c[n_map])
+            eps = float(sol.c_all[n_map])
             for ai, axis in enumerate(s.axes):
                 gain[col + ai] = (
                     1.0 / (1.0 - eps) if axis == "x" else 1.0 / (1.0 + eps) if axis == "y" else 1.0
                 )
-        head_smooth[s.id] = chosen[s.id]
-        if physical and si in phys and train_n != train:
-            # the head's parameters are fitted with maps smoothed as every 5th sample held out
-            # says: the stretches' heavier smoothing biases the maps where they are well
-            # sampled, and the axes and tilts would take the bias
-            if smooth != "auto":
-                smooth_n, c_h, _ = choose_smooth(nes[si], wts, pen, n_coef, smooth, train=train_n, held=test_n)
-            head_smooth[s.id] = smooth_n
-            c = solve_maps(nes[si], wts, pen, head_smooth[s.id], every, n_coef, x0=c_h)
-        grid = c[:n_map].reshape(shape[0], shape[1], n_comp)
+        grid = sol.c[:n_map].reshape(shape[0], shape[1], n_comp)
         for ci, j in enumerate(comps[si]):
             coef[si, j] = grid[:, :, ci]
         col += n_ax
 
     # the physical sensor model where the run turns enough to determine it
-    offset = np.array(base.offset_v, float)
-    axis_rad = np.zeros((len(lay.channels), 2))
-    sensor_off = np.zeros((n_s, 2))
-    sensor_params = {}
+    head = _Head(np.array(base.offset_v, float), np.zeros((len(lay.channels), 2)), np.zeros((n_s, 2)), {})
     if phys and physical:
-        coef, models, nes_p, sols, history = fit_sensor_model(
-            source,
-            base,
-            step,
-            origin,
-            shape,
-            coef,
-            head_smooth,
-            weights,
-            phys,
-            path,
-            smooth == "auto",
-            fit_position,
-            block_mm,
-            chosen,
-        )
+        args = (origin, shape, coef, head_smooth, weights, phys, path, smooth == "auto", fit_position)
+        coef, models, nes_p, sols, _ = fit_sensor_model(source, base, step, *args, block_mm, chosen)
         for si in phys:
             cx0 = lay.channels.index(f"{sensors[si].id}_x")
             c_tr, sol, c_n = sols[si]
             sm = models[si]
             for ai in range(2):
                 o, g, delta, tau, _ = sm.channel(ai)
-                offset[cx0 + ai], gain[cx0 + ai] = o, g
-                axis_rad[cx0 + ai] = delta, tau
+                head.offset[cx0 + ai], gain[cx0 + ai] = o, g
+                head.axis_rad[cx0 + ai] = delta, tau
                 ne = nes_p[si][ai]
                 after_ss[cx0 + ai] = ne.ss(sol)
-                holdout_rms[lay.channels[cx0 + ai]] = rms(ne, c_tr, test)
-                noise_rms[lay.channels[cx0 + ai]] = rms(ne, c_n, test_n)
-            sensor_off[si] = sm.p[6:8]
+                holdout_rms[lay.channels[cx0 + ai]] = _rms(ne, c_tr, test)
+                noise_rms[lay.channels[cx0 + ai]] = _rms(ne, c_n, test_n)
+            head.sensor_off[si] = sm.p[6:8]
             names = SENSOR_PARAMS if fit_position else SENSOR_PARAMS[:6]
-            sensor_params[sensors[si].id] = dict(zip(names, map(float, sm.p), strict=False))
+            head.params[sensors[si].id] = dict(zip(names, map(float, sm.p), strict=False))
     rms_before = np.sqrt(before_ss / np.maximum(before_n, 1))
     rms_after = np.sqrt(after_ss / np.maximum(before_n, 1))
     ch = lay.channels
@@ -553,24 +404,14 @@ def _fit_at(
         "smooth_candidates_rows": tried_rows,
         "min_count": int(min_count),
         "source": str(path),
-        "base_model": {"path": str(model_path), "fingerprint": model_fingerprint(base)},
+        "base_model": {"fingerprint": model_fingerprint(base)},  # its path: fit_field_map's
         "n_samples": int(n_rows),
         "residual_rms_before_v": dict(zip(ch, map(float, rms_before), strict=True)),
         "residual_rms_after_v": dict(zip(ch, map(float, rms_after), strict=True)),
         "holdout_rms_v": holdout_rms,
         "holdout_block_mm": None if block_mm is None else float(block_mm),
         "holdout_rows_rms_v": noise_rms,
-        "swept_mm": {
-            s.id: {"x": [float(lo[si, 0]), float(hi[si, 0])], "y": [float(lo[si, 1]), float(hi[si, 1])]}
-            for si, s in enumerate(sensors)
-        },
-        "mapped_mm": {
-            s.id: {
-                "x": [float(origin[si, 0]), float(origin[si, 0] + w * step)],
-                "y": [float(origin[si, 1]), float(origin[si, 1] + h * step)],
-            }
-            for si, s in enumerate(sensors)
-        },
+        **_boxes(sensors, lo, hi, origin, w, h, step),
         "gain": dict(zip(ch, map(float, gain), strict=True)),
         "theta_within_cell_rad": {s.id: float(th_within[si]) for si, s in enumerate(sensors)},
         "gain_fitted": {s.id: bool(two_axis[si]) for si, s in enumerate(sensors)},
@@ -588,19 +429,7 @@ def _fit_at(
         f"each map falls smoothly to zero over {pad - 3} knots beyond its fitted grid and is zero "
         "over the last 3 (the plain model beyond); flagged outside from the fitted grid's edge"
     )
-    # the cells too far from every sample (the run's holes): flagged outside, so the solvers
-    # weigh that sensor as off its map there rather than trust a map nothing determined
-    holes = None
-    if tracks is not None:
-        far_mm = hole_distance(base.gap_mm, step)
-        far = [far_cells(tracks[si], origin[si], step, w, h, far_mm) for si in range(n_s)]
-        for si, s in enumerate(sensors):
-            info["coverage"][s.id]["hole_cells_flagged"] = int(far[si].sum())
-        info["hole_distance_mm"] = far_mm
-        if any(f.any() for f in far):
-            holes = np.zeros((n_s, shape[0] + 2 * pad, shape[1] + 2 * pad), bool)
-            for si in range(n_s):
-                holes[si, pad : pad + w, pad : pad + h] = far[si]
+    holes = _holes(tracks, base.gap_mm, origin, step, w, h, shape, pad, info)
     rmap = ResidualMap(
         step_mm=step, origin_mm=origin - pad * step, coef=taper_pad(coef, pad), info=info, holes=holes
     )
@@ -611,20 +440,112 @@ def _fit_at(
     noise = np.where(before_n > 0, np.fmax(np.maximum(rms_after, 1e-9), held), base.noise_v)
     fit_info = {**base.fit_info, "field_map": {"source": str(path), "step_mm": step}}
     extra = {}
-    if sensor_params:
-        info["sensor_model"] = sensor_params
-        extra = {"axis_rad": axis_rad, "offset_v": offset}
+    if head.params:
+        info["sensor_model"] = head.params
+        extra = {"axis_rad": head.axis_rad, "offset_v": head.offset}
         if fit_position:
-            extra["sensor_offset_mm"] = sensor_off
-    new = replace(
-        base,
-        residual_map=rmap,
-        noise_v=noise,
-        fit_info=fit_info,
-        gain=gain if any(two_axis) else None,
-        **extra,
-    )
+            extra["sensor_offset_mm"] = head.sensor_off
+    gains = gain if any(two_axis) else None
+    new = replace(base, residual_map=rmap, noise_v=noise, fit_info=fit_info, gain=gains, **extra)
     return FieldCalResult(new, info)
+
+
+def _rms(ne, c, folds):
+    """The rms residual of the solution ``c`` on the rows of ``folds``."""
+    return float(np.sqrt(ne.ss(c, folds) / max(ne.n_rows(folds), 1)))
+
+
+class _Head(NamedTuple):
+    """The head's parameters beside the maps: per channel offset (V) and axis angles (rad),
+    per sensor its position error (mm), and by sensor id the fitted parameters."""
+
+    offset: np.ndarray
+    axis_rad: np.ndarray
+    sensor_off: np.ndarray
+    params: dict
+
+
+def _boxes(sensors, lo, hi, origin, w, h, step):
+    """The model info's ``swept_mm`` and ``mapped_mm``: each sensor's swept and mapped box."""
+
+    def box(x0, x1, y0, y1):
+        return {"x": [float(x0), float(x1)], "y": [float(y0), float(y1)]}
+
+    return {
+        "swept_mm": {s.id: box(lo[si, 0], hi[si, 0], lo[si, 1], hi[si, 1]) for si, s in enumerate(sensors)},
+        "mapped_mm": {
+            s.id: box(origin[si, 0], origin[si, 0] + w * step, origin[si, 1], origin[si, 1] + h * step)
+            for si, s in enumerate(sensors)
+        },
+    }
+
+
+def _holes(tracks, gap_mm, origin, step, w, h, shape, pad, info):
+    """The cells too far from every sample (the run's holes) as the maps' padded (S, Gx, Gy)
+    mask, or None: flagged outside, so the solvers weigh that sensor as off its map there
+    rather than trust a map nothing determined.  Counts go into ``info``."""
+    far_mm = hole_distance(gap_mm, step)
+    far = [far_cells(tracks[si], origin[si], step, w, h, far_mm) for si in range(len(tracks))]
+    for sid, f in zip(info["coverage"], far, strict=True):
+        info["coverage"][sid]["hole_cells_flagged"] = int(f.sum())
+    info["hole_distance_mm"] = far_mm
+    if not any(f.any() for f in far):
+        return None
+    holes = np.zeros((len(tracks), shape[0] + 2 * pad, shape[1] + 2 * pad), bool)
+    for si, f in enumerate(far):
+        holes[si, pad : pad + w, pad : pad + h] = f
+    return holes
+
+
+class _Solved(NamedTuple):
+    """One sensor's maps solved (:func:`_solve_sensor`)."""
+
+    smooth: float  # the maps' smoothing
+    head_smooth: float  # the smoothing the head's parameters are fitted with
+    trial: object  # the candidates tried with stretches of track held out (None: not chosen)
+    trial_rows: object  # and with every 5th sample held out (None: not tried)
+    c_tr: np.ndarray  # on the training rows: the held-out score
+    c_n: np.ndarray  # on the training rows of the every-5th split: the solvers' noise
+    c_all: np.ndarray  # on every row at ``smooth``: the residual after, the gain ratio
+    c: np.ndarray  # the maps kept (at ``head_smooth`` where the head is fitted)
+
+
+def _solve_sensor(nes_s, wts, grid, smooth, folds, head):
+    """Solve one sensor's maps from its normal equations ``nes_s`` (one per axis) on the
+    ``grid`` (shape, components, whether a gain ratio is fitted): the smoothing chosen with
+    stretches of track held out and, where that split is not the every-5th-sample one, the
+    heavier of both choices; ``head``: the head's parameters will be fitted with these maps.
+    Returns a :class:`_Solved`."""
+    train, test, train_n, test_n, every = folds
+    shape, n_comp, with_gain = grid
+    n_coef = shape[0] * shape[1] * n_comp + int(with_gain)
+    pen = curvature_penalty(shape[0], shape[1], n_comp)
+    if with_gain:  # the gain difference is not smoothed
+        import scipy.sparse as sp
+
+        pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
+    chosen, c_tr, trial = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train, held=test)
+    smooth_n, c_h, trial_n = chosen, None, None
+    if smooth == "auto" and train_n != train:
+        # every 5th sample held out chooses too: the maps take the heavier of the two
+        # choices (the stretches alone can choose a lighter smoothing that leaves the
+        # maps' noise where they are well sampled)
+        smooth_n, c_h, trial_n = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
+        if smooth_n > chosen:
+            chosen = smooth_n
+            c_tr = solve_maps(nes_s, wts, pen, smooth_n, train, n_coef, x0=c_tr)
+    c = solve_maps(nes_s, wts, pen, chosen, every, n_coef, x0=c_tr)
+    c_n = c_tr if train_n == train else solve_maps(nes_s, wts, pen, chosen, train_n, n_coef, x0=c)
+    c_all, head_smooth = c, chosen
+    if head and train_n != train:
+        # the head's parameters are fitted with maps smoothed as every 5th sample held out
+        # says: the stretches' heavier smoothing biases the maps where they are well
+        # sampled, and the axes and tilts would take the bias
+        if smooth != "auto":
+            smooth_n, c_h, _ = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
+        head_smooth = smooth_n
+        c = solve_maps(nes_s, wts, pen, head_smooth, every, n_coef, x0=c_h)
+    return _Solved(chosen, head_smooth, trial, trial_n, c_tr, c_n, c_all, c)
 
 
 def calibrate_field(

@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
 from .field.basis import sensor_world_xy
 from .field.bspline import bspline3_weights, grid_cells
+from .fit_data import check_reference
 from .io.log import log_batches
 
 __all__ = [
@@ -51,12 +51,8 @@ def batches(source, batch_rows=_BATCH):
 
 
 def ref_poses(lg, path):
-    if not lg.has_reference:
-        raise InputError(
-            "field calibration needs reference columns x_mm and y_mm (from an "
-            "interferometer, an encoder or the simulator's truth)",
-            path=path,
-        )
+    """The log's reference poses (N, 3) and which are finite; refused without a reference."""
+    check_reference(lg, path, "field calibration")
     poses = lg.ref_pose()
     return poses, np.all(np.isfinite(poses), axis=1)
 

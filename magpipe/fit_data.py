@@ -70,10 +70,11 @@ class FitResult:
         return "\n".join(lines)
 
 
-def check_reference(lg, path):
+def check_reference(lg, path, task="fit"):
+    """Refuse a log without reference columns: ``task`` (fit, field calibration) needs them."""
     if not lg.has_reference:
         raise ModelError(
-            "fit needs reference columns x_mm and y_mm (from an interferometer, "
+            f"{task} needs reference columns x_mm and y_mm (from an interferometer, "
             "an encoder or the simulator's truth)",
             path=path,
         )

@@ -45,7 +45,7 @@ def residual_field_v(rmap, sensor_index, px_mm, py_mm):
     Zero where a point lies beyond the map's grid (as the kernels do: no correction there);
     ``inside`` is False there, in the map's taper band and in its holes (where the kernels
     flag it).
-    The numpy twin of the map part of :func:`magpipe.field.kernels.predict`.
+    The numpy twin of the map part of :func:`magpipe.field.kernels.predict_ws`.
     """
     coef = np.asarray(rmap.coef[sensor_index], float)  # (3, Gx, Gy)
     origin, step = np.asarray(rmap.origin_mm)[sensor_index], float(rmap.step_mm)
