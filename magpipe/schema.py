@@ -13,9 +13,9 @@ import functools
 import hashlib
 import json
 import math
-import os
 from pathlib import Path
 
+from .cachedir import cache_dir
 from .errors import FormatError
 
 __all__ = ["load_schema", "validate", "read_json"]
@@ -69,8 +69,7 @@ def _digest(name, text):
 
 
 def _valid_dir():
-    root = os.environ.get("MAGPIPE_CACHE_DIR") or Path.home() / ".cache" / "magpipe"
-    return Path(root).expanduser() / "valid"
+    return cache_dir() / "valid"
 
 
 def _known_valid(key):

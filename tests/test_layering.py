@@ -13,7 +13,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1] / "magpipe"
-BASE = {"magpipe", "magpipe.errors", "magpipe.flags", "magpipe.schema", "magpipe.layout", "magpipe.atomic"}
+BASE = {
+    "magpipe", "magpipe.errors", "magpipe.flags", "magpipe.schema", "magpipe.layout", "magpipe.atomic",
+    "magpipe.cachedir",
+}  # fmt: skip
 LAYERS = ("io", "field", "solvers")  # bottom up, above the base
 
 

@@ -62,15 +62,14 @@ import contextlib
 import hashlib
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import numpy as np
 from numba import njit, prange
 
 from ..atomic import atomic_path
+from ..cachedir import cache_dir as cache_dir_of
 from ..errors import InputError
 
 __all__ = ["HalbachConfig", "HalbachField", "PATTERNS"]
@@ -307,12 +306,6 @@ def _spline_eval(coef, x0, inv_h, lo, hi, xs, ys, out):
     return flag
 
 
-def _cache_dir(cache_dir):
-    if cache_dir is None:
-        cache_dir = os.environ.get("MAGPIPE_CACHE_DIR") or Path.home() / ".cache" / "magpipe"
-    return Path(cache_dir).expanduser()
-
-
 class HalbachField:
     """The field of a Halbach magnet matrix, tabulated at the gap height for speed.
 
@@ -368,7 +361,7 @@ class HalbachField:
         """The table (m, m, 3) T: loaded from the cache, or computed and saved."""
         spec = {"version": _VERSION, "config": asdict(self.config), "grid_mm": h, "nodes": m}
         key = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:20]
-        folder = _cache_dir(cache_dir)
+        folder = cache_dir_of(cache_dir)
         path = folder / f"halbach-{key}.npz"
         with contextlib.suppress(Exception):  # a missing or damaged file is recomputed
             with np.load(path) as f:
