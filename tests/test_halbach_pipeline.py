@@ -66,12 +66,12 @@ def test_field_maps_bring_a_held_out_rotating_run_to_tens_of_microns(halbach):
     raw, raw_bound = rmse_and_bound(before, base, before["valid"])
     np.testing.assert_array_less([40, 55], raw / raw_bound)
     np.testing.assert_array_less(raw / raw_bound, [66, 92])
-    # with the maps, over every valid sample: 8.6 / 11.0 um, 1.51 / 1.33x the bound (the
-    # approach from the origin is outside the maps: the plain model's error there)
+    # with the maps, over every valid sample: 9.5 / 11.6 um, 1.67 / 1.41x the bound (the
+    # approach from the origin and the maps' holes are outside: the plain model's error there)
     assert after["valid"].mean() > 0.99
     cal, cal_bound = rmse_and_bound(after, mapped, after["valid"])
     np.testing.assert_array_less(cal / cal_bound, 1.8)
-    # inside the mapped area: 1.31 / 1.17x the bound
+    # inside the mapped area (93.7 % of the samples): 1.33 / 1.19x the bound
     inside = after["valid"] & ((after["flags"] & F_OUTSIDE_MAP) == 0)
     assert inside.mean() > 0.9
     rmse_in, bound_in = rmse_and_bound(after, mapped, inside)
