@@ -82,7 +82,8 @@ def test_pieces_on_the_crossed_matrix_keep_the_twin(cli, tmp_path, small_pieces,
     assert e[par["valid"].astype(bool)].max() < 1.0  # no twin (36 mm) anywhere
 
 
-def test_a_seam_in_a_blackout_is_solved_from_the_last_pose(cli, model_path, tmp_path, small_pieces):
+@pytest.mark.parametrize("solver", ["nls", "ukf"])
+def test_a_seam_in_a_blackout_is_solved_from_the_last_pose(cli, model_path, tmp_path, small_pieces, solver):
     # nothing read across the second piece's overlap: no lattice vector from the seam, so
     # the piece is solved again from the first one's last pose (18 mm before, inside a leg)
     log = tmp_path / "z.parquet"
@@ -91,8 +92,8 @@ def test_a_seam_in_a_blackout_is_solved_from_the_last_pose(cli, model_path, tmp_
     seam = int(np.linspace(0, len(lg), 4)[1])  # three pieces of one batch
     lg.readings_v[seam - 66 : seam + 4] = np.nan
     write_log(log, lg)
-    seq = _estimate(cli, log, model_path, tmp_path / "s.parquet", "--jobs", 1)
-    par = _estimate(cli, log, model_path, tmp_path / "p.parquet", "--jobs", 3)
+    seq = _estimate(cli, log, model_path, tmp_path / "s.parquet", "--solver", solver, "--jobs", 1)
+    par = _estimate(cli, log, model_path, tmp_path / "p.parquet", "--solver", solver, "--jobs", 3)
     assert par["pieces"]["solved_in_order"] >= 1
     ok = seq["valid"].astype(bool) & par["valid"].astype(bool)
     assert ok[seam + 40 :].mean() > 0.99
