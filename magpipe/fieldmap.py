@@ -429,7 +429,7 @@ def _fit_at(
         f"each map falls smoothly to zero over {pad - 3} knots beyond its fitted grid and is zero "
         "over the last 3 (the plain model beyond); flagged outside from the fitted grid's edge"
     )
-    holes = _holes(tracks, base.gap_mm, origin, step, w, h, shape, pad, info)
+    holes = _holes(sensors, tracks, base.gap_mm, origin, step, w, h, shape, pad, info)
     rmap = ResidualMap(
         step_mm=step, origin_mm=origin - pad * step, coef=taper_pad(coef, pad), info=info, holes=holes
     )
@@ -480,14 +480,14 @@ def _boxes(sensors, lo, hi, origin, w, h, step):
     }
 
 
-def _holes(tracks, gap_mm, origin, step, w, h, shape, pad, info):
+def _holes(sensors, tracks, gap_mm, origin, step, w, h, shape, pad, info):
     """The cells too far from every sample (the run's holes) as the maps' padded (S, Gx, Gy)
     mask, or None: flagged outside, so the solvers weigh that sensor as off its map there
     rather than trust a map nothing determined.  Counts go into ``info``."""
     far_mm = hole_distance(gap_mm, step)
     far = [far_cells(tracks[si], origin[si], step, w, h, far_mm) for si in range(len(tracks))]
-    for sid, f in zip(info["coverage"], far, strict=True):
-        info["coverage"][sid]["hole_cells_flagged"] = int(f.sum())
+    for s, f in zip(sensors, far, strict=True):
+        info["coverage"][s.id]["hole_cells_flagged"] = int(f.sum())
     info["hole_distance_mm"] = far_mm
     if not any(f.any() for f in far):
         return None
