@@ -37,7 +37,8 @@ def _unit(path):
         path = (head, *path[2:])  # the subset's numbers have the units of the full run's
     if head == "accuracy":
         if len(path) == 3 and path[1] in AXIS_UNIT:
-            return "1" if last in ("slip_samples", "slip_events", "efficiency") else AXIS_UNIT[path[1]]
+            unitless = ("slip_samples", "slip_events", "efficiency", "max_sigmas")
+            return "1" if last in unitless else AXIS_UNIT[path[1]]
         return {"half_pitch_mm": "mm", "speed_below_mm_s": "mm/s"}.get(last, "1")
     if head == "precision":
         return AXIS_UNIT[path[1]]

@@ -108,36 +108,46 @@ def _slip_events(mask):
     return int(np.count_nonzero(np.diff(np.concatenate([[0], mask.astype(np.int8)])) == 1))
 
 
-def _crlb_rms(model, x, y, th, dof, channels_ok, subsets=(), chunk=100_000):
-    """RMS over samples of the Cramer-Rao std (x, y mm, theta rad), over all and over subsets.
+def _crlb_rms(model, x, y, th, dof, channels_ok, err, subsets=(), chunk=100_000):
+    """RMS over samples of the Cramer-Rao std (x, y mm, theta rad), over all and over subsets,
+    and the largest error in units of its own sample's std.
 
     Parameters
     ----------
     model, dof, channels_ok : as :func:`magpipe.crlb.crlb_std`
     x, y, th : (N,) poses (mm, rad)
+    err : (N, dof) errors (mm, rad)
     subsets : (N,) bool masks to aggregate over as well
     chunk : samples per bound evaluation (bounds the memory)
 
     Returns
     -------
-    list of (dof,) arrays : over all samples, then one per subset (NaN where empty)
+    (rms, max_sigmas) : lists of (dof,) arrays, over all samples, then one per subset
+        (NaN where empty)
     """
     from .crlb import crlb_std
 
     masks = [np.ones(len(x), bool), *subsets]
     ss = np.zeros((len(masks), dof))
+    zmax = np.full((len(masks), dof), np.nan)
     for i in range(0, len(x), chunk):
         sl = slice(i, i + chunk)
         std = crlb_std(
             model, x[sl], y[sl], th[sl], dof, channels_ok=None if channels_ok is None else channels_ok[sl]
         )
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.abs(err[sl]) / std
+        z[~np.isfinite(z)] = np.nan  # no bound where the channels left cannot fix the pose
         for k, m in enumerate(masks):
             ss[k] += np.sum(std[m[sl]] ** 2, axis=0)
+            if m[sl].any() and np.isfinite(z[m[sl]]).any():
+                zmax[k] = np.fmax(zmax[k], np.nanmax(z[m[sl]], axis=0))
     counts = [int(m.sum()) for m in masks]
-    return [np.sqrt(s / n) if n else np.full(dof, np.nan) for s, n in zip(ss, counts, strict=True)]
+    rms = [np.sqrt(s / n) if n else np.full(dof, np.nan) for s, n in zip(ss, counts, strict=True)]
+    return rms, list(zmax)
 
 
-def _axis_metrics(ax, e, sel, segs, bound):
+def _axis_metrics(ax, e, sel, segs, bound, max_sigmas=None):
     """Error statistics of one axis over the samples ``sel``, with their bound and efficiency.
 
     Parameters
@@ -147,19 +157,22 @@ def _axis_metrics(ax, e, sel, segs, bound):
     sel : (N,) bool, the samples the statistics cover
     segs : standstill segments ``(start, stop)`` for the resolution
     bound : RMS Cramer-Rao std over ``sel`` in mm / rad, or None without a model
+    max_sigmas : the largest ``|e| / std`` over ``sel`` (each sample's own bound), or None
 
     Returns
     -------
-    dict : unit, rmse, mean, max, p95, p99, resolution, crlb_rms, efficiency
+    dict : unit, rmse, mean, max, p95, p99, resolution, crlb_rms, efficiency, max_sigmas
     """
     m = {"unit": AXIS_UNIT[ax], **_stats(e[sel]), "resolution": _pooled_std(e, sel, segs)}
     b = None if bound is None else float(bound * AXIS_SCALE[ax])
     m["crlb_rms"] = b
     m["efficiency"] = m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b) else None
+    z = None if max_sigmas is None else float(max_sigmas)
+    m["max_sigmas"] = z if z is not None and math.isfinite(z) else None
     return m
 
 
-def _inside_maps(err, valid, inside, axes, segs, bound):
+def _inside_maps(err, valid, inside, axes, segs, bound, max_sigmas):
     """The accuracy over the valid samples inside the field maps: ``accuracy["inside_maps"]``.
 
     Parameters
@@ -169,6 +182,7 @@ def _inside_maps(err, valid, inside, axes, segs, bound):
     axes : the axes of the run
     segs : standstill segments for the resolution
     bound : (dof,) RMS Cramer-Rao std over ``inside`` (mm, rad), or None without a model
+    max_sigmas : (dof,) the largest error over ``inside`` in its sample's std, or None
 
     Returns
     -------
@@ -181,7 +195,9 @@ def _inside_maps(err, valid, inside, axes, segs, bound):
         "share": int(inside.sum()) / n_valid,
     }
     for k, ax in enumerate(axes):
-        doc[ax] = _axis_metrics(ax, err[ax], inside, segs, None if bound is None else bound[k])
+        doc[ax] = _axis_metrics(
+            ax, err[ax], inside, segs, *((None, None) if bound is None else (bound[k], max_sigmas[k]))
+        )
     return doc
 
 
@@ -200,19 +216,22 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     axes = ("x", "y", "theta") if run.dof == 3 else ("x", "y")
     outside = valid & ((c["flags"] & F_OUTSIDE_MAP) != 0)
     inside = valid & ~outside if outside.any() else None  # the subset exists where a sample is outside
-    bound = bound_in = None
+    bound = bound_in = z_all = z_in = None
     if model is not None and valid.any():
         ok = ref.get("channels_ok")
-        bound, *rest = _crlb_rms(
+        e_mm = np.column_stack([err[ax][valid] / (AXIS_SCALE[ax]) for ax in axes])
+        (bound, *rest), (z_all, *z_rest) = _crlb_rms(
             model,
             rx[valid],
             ry[valid],
             rth[valid],
             run.dof,
             None if ok is None else ok[idx][valid],
+            e_mm,
             subsets=() if inside is None else (inside[valid],),
         )
         bound_in = rest[0] if rest else None
+        z_in = z_rest[0] if z_rest else None
     acc = {
         "reference": str(ref_path),
         "matched_samples": int(len(idx)),
@@ -227,7 +246,7 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     any_slip = np.zeros(len(idx), bool)
     for k, ax in enumerate(axes):
         e = err[ax]
-        m = _axis_metrics(ax, e, valid, segs, None if bound is None else bound[k])
+        m = _axis_metrics(ax, e, valid, segs, *((None, None) if bound is None else (bound[k], z_all[k])))
         if ax != "theta":
             slip = valid & (np.abs(e) > pitch_mm / 2 * 1e3)
             any_slip |= slip
@@ -240,7 +259,7 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
         "half_pitch_mm": pitch_mm / 2,
     }
     if inside is not None:
-        acc["inside_maps"] = _inside_maps(err, valid, inside, axes, segs, bound_in)
+        acc["inside_maps"] = _inside_maps(err, valid, inside, axes, segs, bound_in, z_in)
     return acc
 
 

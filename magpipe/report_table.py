@@ -67,6 +67,7 @@ def _axis_rows(blocks, axes):
         for key, name in _AXIS_ROWS:
             rows.append((f"  {ax} {name} [{u}]", [_num(_get(b, ax, key)) for b in blocks]))
         rows.append((f"  {ax} RMSE / CRLB", [_num(_get(b, ax, "efficiency")) for b in blocks]))
+        rows.append((f"  {ax} max |e| / own CRLB", [_num(_get(b, ax, "max_sigmas")) for b in blocks]))
     return rows
 
 

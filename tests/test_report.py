@@ -48,14 +48,19 @@ def _meta(path):
     return doc
 
 
-def _fisher_bound(model, x, y, th, noise, dof):
-    """RMS Cramer-Rao std (mm, rad), computed here from the model's Jacobian."""
+def _fisher_std(model, x, y, th, noise, dof):
+    """Per-sample Cramer-Rao std (N, dof) (mm, rad), computed here from the model's Jacobian."""
     _, jac = model.predict(x, y, th)
     j = jac[:, :, :dof]
     w = 1.0 / noise**2
     info = np.einsum("c,nci,ncj->nij", w, j, j)
     cov = np.linalg.inv(info)
-    return np.sqrt(np.mean(np.diagonal(cov, axis1=1, axis2=2), axis=0))
+    return np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+
+
+def _fisher_bound(model, x, y, th, noise, dof):
+    """RMS Cramer-Rao std (mm, rad), computed here from the model's Jacobian."""
+    return np.sqrt(np.mean(_fisher_std(model, x, y, th, noise, dof) ** 2, axis=0))
 
 
 def _slip_copy(src, dst, spans):
@@ -138,11 +143,18 @@ def test_crlb_and_efficiency(data, tmp_path):
     model = load_model(data / "model.json")
     noise = np.array([noise_doc[c] for c in model.channels])
     b = _fisher_bound(model, r["x_mm"], r["y_mm"], r["theta_rad"], noise, 2) * 1e3
+    std = _fisher_std(model, r["x_mm"], r["y_mm"], r["theta_rad"], noise, 2) * 1e3
+    t = _cols(data / "nls.parquet")
     acc = res.summary["runs"][0]["accuracy"]
+    assert t["valid"].all()
     for k, ax in enumerate(("x", "y")):
         assert acc[ax]["crlb_rms"] == pytest.approx(b[k], rel=1e-9)
         assert acc[ax]["efficiency"] == pytest.approx(acc[ax]["rmse"] / b[k], rel=1e-9)
         assert 0.8 < acc[ax]["efficiency"] < 1.5  # nls on the model's own data sits at the bound
+        # the worst error in its own sample's bound: Gaussian noise's extreme over the run
+        z = np.abs(t[f"{ax}_mm"] - r[f"{ax}_mm"]) * 1e3 / std[:, k]
+        assert acc[ax]["max_sigmas"] == pytest.approx(z.max(), rel=1e-9)
+        assert 2.5 < acc[ax]["max_sigmas"] < 6.0
 
 
 def test_theta_metrics_dof3(data, tmp_path):
