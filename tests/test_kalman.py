@@ -10,7 +10,7 @@ from magpipe.errors import InputError
 from magpipe.estimate import estimate_log
 from magpipe.field.model import load_model
 from magpipe.fit import fit_log
-from magpipe.io.log import read_log
+from magpipe.io.log import Log, read_log
 from magpipe.simulate import simulate
 from magpipe.solvers import common as C
 from magpipe.solvers.base import SolverSettings, get_solver
@@ -306,3 +306,52 @@ def test_cholesky_never_fails():
     assert np.all(np.linalg.eigvalsh(p) > -1e-12 * np.trace(p))
     nan = np.full((3, 3), np.nan)
     assert chol_psd(nan, 3, l) == 2 and np.all(np.isfinite(l[:3, :3]))
+
+
+@pytest.mark.parametrize("basis, harmonics", [("separable", (1, 5)), ("full", (1, 3))])
+def test_a_low_rate_ukf_uses_each_sample_as_the_ekf_does(basis, harmonics, tmp_path):
+    """At 300 Hz with the default process noise the prediction is ~0.3 mm wide, a hundred
+    times the fix: sigma points spread over it see the field's curvature as noise (a 2.4 um
+    fix came out at 9 um where a channel sat at its field's extremum).  Standing still at
+    poses over a pitch, on readings made from the model itself (superposed: the separable
+    basis; a product field: the full one): the ukf's error and its own std as the ekf's and
+    the per-sample bound."""
+    p = tmp_path / "fit.parquet"
+    simulate(
+        "kawato3",
+        p,
+        trajectory="raster",
+        duration_s=20,
+        rate_hz=500,
+        seed=7,
+        basis=basis,
+        harmonics=harmonics,
+    )
+    model = fit_log(p, basis, harmonics).model
+    model = replace(model, noise_v=np.full(len(model.channels), 1e-3))  # the readings' noise
+    rng = np.random.default_rng(3)
+    n = 150
+    t = np.arange(n) / 300.0
+    lay = read_log(p).layout
+    rms = {"ekf": [], "ukf": []}
+    std = {"ekf": [], "ukf": []}
+    bounds = []
+    for gx in np.linspace(0.0, PITCH, 5, endpoint=False):
+        for gy in np.linspace(0.0, PITCH, 5, endpoint=False):
+            x0, y0 = 3.1 + gx, 1.7 + gy
+            x, y = np.full(n, x0), np.full(n, y0)
+            h, _ = model.predict(x, y, 0.0 * x)
+            ref = {"t_s": t, "x_mm": x, "y_mm": y, "theta_rad": 0.0 * x}
+            lg = Log(t, h + rng.normal(0.0, 1e-3, h.shape), lay, ref, {})
+            bounds.append(crlb_std(model, x[:1], y[:1], 0.0, 2)[0])
+            for s in rms:
+                tr = estimate_log(lg, model, s, SolverSettings(start_x_mm=x0, start_y_mm=y0))
+                assert tr["valid"].all()
+                e = _errors(tr, lg)[20:, :2]
+                rms[s].append(np.sqrt(np.mean(e**2, axis=0)))
+                std[s].append([np.mean(tr["std_x_mm"][20:]), np.mean(tr["std_y_mm"][20:])])
+    r_ekf, r_ukf = np.array(rms["ekf"]), np.array(rms["ukf"])
+    s_ukf, b = np.array(std["ukf"]), np.array(bounds)
+    np.testing.assert_array_less(s_ukf, 1.1 * b)  # its std at the bound at every pose
+    np.testing.assert_array_less(r_ukf, 1.35 * b)  # 130 samples: the rms within ~25 % of sigma
+    assert np.sqrt(np.mean(r_ukf**2)) < 1.1 * np.sqrt(np.mean(r_ekf**2))

@@ -58,6 +58,9 @@ LOCAL_FRAC = 1.0 / 20.0  # predicted position std above pitch * this: fix global
 PERIOD_FRAC = 0.25  # predicted position std above the look-alike distance * this: the period
 # count may be off (2 sigma past half the distance to the nearest pose that reads alike)
 MAX_IEKF = 5  # linearizations of an iterated EKF update
+# the UKF's update is done again from the prior, linearized at its posterior, where the
+# prior's position variance exceeds the posterior's this many times (:func:`kf_track`)
+RELIN_VAR_RATIO = 2.0
 THETA_ARM_MM = 100.0  # theta std is compared with positions at this arm (common's convention)
 
 

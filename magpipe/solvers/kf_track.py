@@ -38,6 +38,7 @@ from .kf_state import (
     MODE_UKF,
     NX_MAX,
     PERIOD_FRAC,
+    RELIN_VAR_RATIO,
     cv_predict,
     maneuver,
     pose_var,
@@ -176,12 +177,48 @@ def _predict_only(o, lock, var_pos, k, w, events):
 
 
 @njit(cache=True, inline="always")
+def _copy_state(xs, ps, xd, pd, nx):
+    for r in range(nx):
+        xd[r] = xs[r]
+        for c in range(nx):
+            pd[r, c] = ps[r, c]
+
+
+@njit(cache=True, inline="always")
+def _relinearize(v, m, k, w):
+    """The UKF's nominal update once more, from the prior (``w.x0``, ``w.p0``) linearized at
+    its posterior: where the prior is far wider than the posterior (a low sample rate), the
+    sigma points spread over the prior see the field's curvature, which the update takes for
+    noise (at 300 Hz with the default process noise the prior is ~0.3 mm wide; a 2.4 um fix
+    came out at 9 um).  The update linearized at the posterior (a pass of the iterated EKF,
+    the limit of sigma points about the posterior) uses each channel as the noise allows,
+    with the EKF's nominal gates.  Where they fail, the prior is restored and the caller
+    tries the hypotheses (an outlier the wide prior's sigma points hid shows here).
+    Returns :func:`kf_nominal.ekf_nominal`'s tuple."""
+    x = w.x
+    p = w.p
+    nx = k.nx
+    for q in range(nx):
+        w.xl[q] = x[q]  # the UKF's posterior: the linearization point
+    _copy_state(w.x0, w.p0, x, p, nx)
+    w.pose3[0] = w.xl[0]
+    w.pose3[1] = w.xl[1]
+    w.pose3[2] = w.xl[2] if k.dof == 3 else k.th_fix
+    predict_m(w.pose3, m, w.h0, w.jac, w.outside, w.wsk)
+    for c in range(w.h0.shape[0]):  # the readings linearized about xl, at the prior
+        for q in range(k.dof):
+            w.h0[c] += w.jac[c, q] * (x[q] - w.xl[q])
+    return ekf_nominal(x, p, k.dof, nx, v, w.inv_var, w.var, w.avail, k.gate, k.ogate, w.h0, w.jac, w.q3)
+
+
+@njit(cache=True, inline="always")
 def _nominal(mode, v, m, k, w):
     """The nominal update (all channels, one pass; no gains), in its own code: nearly every
     sample.  Returns (accepted, NIS, sum r^2, channels, covariance needs repair)."""
     x = w.x
     p = w.p
     if mode == MODE_UKF:
+        _copy_state(x, p, w.x0, w.p0, k.nx)  # the prior, for :func:`_relinearize`
         ukf_sigma_poses(x, p, k.dof, k.nx, k.wts[0], k.th_fix, k.permute, w.lc, w.pt, w.lt, w.sp)
         sigma_readings(w.sp, 2 * k.dof + 1, 0, m, m, m, w)
         ukf_moments(x, k.dof, 0, k.nx, k.wts, True, m[3], w)
@@ -205,14 +242,6 @@ def _moments(mode, m, mx, my, st, k, w):
         ukf_moments(w.x, k.dof, k.na, k.nx, k.wts, False, m[3], w)
     else:
         ekf_moments(w.x, w.p, k.dof, k.na, k.nx, st, m, mx, my, w.xl, w)
-
-
-@njit(cache=True, inline="always")
-def _copy_state(xs, ps, xd, pd, nx):
-    for r in range(nx):
-        xd[r] = xs[r]
-        for c in range(nx):
-            pd[r, c] = ps[r, c]
 
 
 @njit(cache=True)
@@ -444,6 +473,11 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             if fast:
                 if repair:
                     repair_cov(p, k.nx, w.lp)
+                if mode == MODE_UKF and var_pos > RELIN_VAR_RATIO * pose_var(p, k.dof):
+                    fast, nis_fast, res_ss, nu, repair = _relinearize(v, m, k, w)
+                    if repair:
+                        repair_cov(p, k.nx, w.lp)
+            if fast:
                 o[C.O_NIS] = nis_fast
                 o[C.O_RES] = np.sqrt(res_ss / nu)
                 valid = True
