@@ -69,6 +69,36 @@ def test_estimate_loads_no_scipy_linalg_nor_pandas(run, tmp_path):
     assert pq.read_table(outs["preload"]).equals(pq.read_table(outs["plain"]))
 
 
+def test_cached_kernels_load_without_numbas_compiler_registries(run, tmp_path):
+    """A run whose kernels are all cached initializes numba's runtime only
+    (magpipe.field.jit.light_cache_load): none of the typing and lowering registries a
+    compile needs is imported, and the result is the one of numba's own cache load."""
+    log, model = tmp_path / "z.parquet", tmp_path / "m.json"
+    assert run("simulate", "--duration", 1, "--seed", 3, "-o", log).exit_code == 0
+    assert run("fit", log, "-o", model).exit_code == 0
+    registries = ("numba.np.arraymath", "numba.np.linalg", "numba.typed.typeddict", "numba.cpython.setobj")
+    outs = {}
+    for how in ("warm", "light", "numba"):  # the first run fills any cache entry missing
+        outs[how] = tmp_path / f"{how}.parquet"
+        code = (
+            "import sys\n"
+            + "import magpipe.field.jit as jit, numba.core.caching as caching\n"
+            + ("caching.Cache.load_overload = jit.NUMBA_LOAD_OVERLOAD\n" if how == "numba" else "")
+            + "from magpipe.cli import main\n"
+            + f"main(['estimate', {str(log)!r}, '--model', {str(model)!r}, '--solver', 'nls', "
+            + f"'-o', {str(outs[how])!r}], standalone_mode=False)\n"
+            + f"print(sorted(m for m in {registries!r} if m in sys.modules))\n"
+        )
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        if how == "light":
+            assert res.stdout.strip() == "[]", res.stderr
+        if how == "numba":
+            assert res.stdout.strip() == str(sorted(registries)), res.stderr
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(outs["light"]).equals(pq.read_table(outs["numba"]))
+
+
 def test_version(run):
     res = run("--version")
     assert res.exit_code == 0 and "magpipe, version" in res.output
