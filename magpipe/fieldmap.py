@@ -138,6 +138,14 @@ class FieldCalResult:
                         else ""
                     )
                 )
+        if any(cov.get("hole_cells_flagged") for cov in inf.get("coverage", {}).values()):
+            # between passes the maps' error grows with the distance to the nearest sample (the
+            # crossed +-5 deg zigzag: 1.0 mV within 0.5 mm, 2-7 mV at 0.5-1 mm, 15 mV at 1-1.5 mm)
+            lines.append(
+                f"  to fill the holes: a run whose passes lie at most {2 * inf['hole_distance_mm']:.2g} mm "
+                "apart at every sensor (a run that turns spreads them: a sensor r mm from the centre "
+                "moves r dtheta across them)"
+            )
         for sid, p in inf.get("sensor_model", {}).items():
             lines.append(
                 f"  sensor {sid}: y/x gain ratio {np.exp(-p['gain_ratio']):.5f}, axes at "

@@ -100,6 +100,7 @@ def test_the_hole_is_flagged_in_the_model(holed):
     assert info["hole_distance_mm"] == pytest.approx(0.75)
     assert info["holdout_block_mm"] == pytest.approx(5 * 1.0, rel=0.1)  # 5 line spacings
     assert "flagged outside" in holed["stderr"]
+    assert "passes lie at most 1.5 mm apart at every sensor" in holed["stderr"]
     lay = read_log(holed["dir"] / "zz.parquet").layout
     for s in lay.sensors:
         e = rm["sensors"][s.id]
