@@ -184,7 +184,7 @@ def _copy_state(xs, ps, xd, pd, nx):
             pd[r, c] = ps[r, c]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)  # not inlined: kept out of the loop's code (inlined, the ekf ran 15-20 % slower)
 def _relinearize(v, m, k, w):
     """The UKF's nominal update once more, from the prior (``w.x0``, ``w.p0``) linearized at
     its posterior: where the prior is far wider than the posterior (a low sample rate), the
