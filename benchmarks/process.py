@@ -137,11 +137,37 @@ def main():
                 ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{rss:.0f}",
                  f"{speedup:.2f}x faster with {os.cpu_count()} jobs", goal)
             )  # fmt: skip
+            if s == "nls":  # the pieces' own speed-up: the solve of a log in memory, no I/O
+                one, two = _in_process(big, model, s, dof, args.repeat)
+                rows.append(
+                    ("  in process (log in memory)", f"{n / two:,.0f}", f"{two:.2f}", "",
+                     f"{one / two:.2f}x faster with {os.cpu_count()} jobs",
+                     f">= 1.6: {'ok' if one / two >= 1.6 else 'under'}")
+                )  # fmt: skip
     print(f"python -c 'import numpy, pandas, pyarrow.parquet': {imports:.2f} s (median)")
     head = ("run", "samples/s", "wall s", "peak MB", "ratio", "target")
     widths = [max(len(str(r[i])) for r in [*rows, head]) for i in range(len(head))]
     for r in [head, *rows]:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)))
+
+
+def _in_process(log, model, solver, dof, repeat):
+    """Best wall time (s) of ``estimate_log`` on the log read into memory: 1 job, then all cores."""
+    import time
+
+    from magpipe.estimate import estimate_log
+    from magpipe.io.log import read_log
+    from magpipe.solvers.base import SolverSettings
+
+    lg, st, cores = read_log(log), SolverSettings(dof=dof), os.cpu_count() or 1
+    estimate_log(lg.slice(slice(0, 20_000)), model, solver, st, jobs=cores)  # warm
+    best = {}
+    for _ in range(repeat):
+        for jobs in (1, cores):
+            t0 = time.perf_counter()
+            estimate_log(lg, model, solver, st, jobs=jobs)
+            best[jobs == 1] = min(best.get(jobs == 1, float("inf")), time.perf_counter() - t0)
+    return best[True], best[False]
 
 
 def _mark(ratio, target):
