@@ -16,6 +16,12 @@ IV.  the update: the sigma points through the field model, ``y_hat``, ``P_yy + R
 V.   all channels of a sample in one pass (R is diagonal; the patent's loop over the
      sensors would redraw sigma points per channel for the same information).
 
+Where the prediction is far wider than the update leaves it (its position variance over
+twice the posterior's: a low sample rate, ~0.3 mm at 300 Hz with the default process noise),
+the sigma points spread over the prediction see the field's curvature and take it for
+noise; there the update is done again from the prediction, linearized at the UKF's
+posterior (:func:`magpipe.solvers.kf_track._relinearize`).
+
 Only the 2 dof + 1 sigma points that move the pose evaluate the field model: those of
 the velocity columns read exactly as the centre, those of the gain columns reuse the
 centre's X and Y parts (the sums are the full sigma-point sums).  With dof 3 the
