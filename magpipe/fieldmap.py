@@ -252,8 +252,12 @@ def fit_field_map(
         cands = step_candidates(spacing, base.gap_mm, hi - lo)
         tried, res = [], None
         for st in cands:  # coarse to fine: stop once a finer step no longer helps
-            try:  # the step on the maps alone; the sensor model once, at the chosen step
-                r = _fit_at(source, base, st, **{**common, "physical": False})
+            # each step scored with the head's model where the run turns: on the maps alone
+            # the head's heading-dependent readings count as misfit at every step, and the
+            # choice stops too coarse (1.4 mm where 1 mm halves the held-out residual of a
+            # turning zigzag, benchmarks/calibration.py)
+            try:
+                r = _fit_at(source, base, st, **common)
             except ModelError:  # too fine for the run's coverage
                 break
             tried.append(
@@ -276,8 +280,6 @@ def fit_field_map(
                 "sparse for a field map; pass --map-step-mm",
                 path=path,
             )
-        if res.info.get("physical_possible"):
-            res = _fit_at(source, base, res.info["step_mm"], **common)
         res.info["step_choice"] = {
             "mode": "auto",
             "line_spacing_mm": {
@@ -289,7 +291,6 @@ def fit_field_map(
             "tried": tried,
             "chosen_mm": float(res.info["step_mm"]),
         }
-    res.info.pop("physical_possible", None)
     res.info["base_model"] = {"path": str(model_path), **res.info["base_model"]}
     if gap_note is not None:
         res.info["gap_moved"] = gap_note
@@ -315,7 +316,7 @@ def _at_run_gap(base, z_lo, z_hi, path):
 
 
 def _fit_at(
-    source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm, physical=True
+    source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm
 ):
     """The maps at one knot spacing (passes 2 and 3 and the solve) over the run's extent
     ``ext`` (pass 1, :class:`~magpipe.fieldmap_passes.Extent`): a FieldCalResult."""
@@ -355,7 +356,7 @@ def _fit_at(
         if any(ne.n_rows() == 0 for ne in nes[si]):
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
         wts = weights[col : col + n_ax]
-        head = physical and si in phys
+        head = si in phys
         sol = _solve_sensor(nes[si], wts, (shape, n_comp, two_axis[si]), smooth, folds, head)
         chosen[s.id], head_smooth[s.id] = sol.smooth, sol.head_smooth
         if sol.trial is not None:
@@ -380,7 +381,7 @@ def _fit_at(
 
     # the physical sensor model where the run turns enough to determine it
     head = _Head(np.array(base.offset_v, float), np.zeros((len(lay.channels), 2)), np.zeros((n_s, 2)), {})
-    if phys and physical:
+    if phys:
         args = (origin, shape, coef, head_smooth, weights, phys, path, smooth == "auto", fit_position)
         coef, models, nes_p, sols, _ = fit_sensor_model(source, base, step, *args, block_mm, chosen)
         for si in phys:
@@ -428,7 +429,6 @@ def _fit_at(
         "coverage": coverage_report(sensors, counts, masks, origin, c0, step, w, h, int(min_count)),
         "identifiability": identifiability_report(sensors, th_within, two_axis, fit_position),
     }
-    info["physical_possible"] = bool(phys) and not physical
     info["holdout_score_v"] = float(np.sqrt(np.mean([v**2 for v in holdout_rms.values()])))
     info["holdout_rows_score_v"] = float(np.sqrt(np.mean([v**2 for v in noise_rms.values()])))
     pad = taper_knots(step)

@@ -79,7 +79,7 @@ def calibrated(request, tmp_path_factory):
         log,
     )
     _run("fit", log, "--terms", "full", "--harmonics", "1,3,5", "--gap-mm", 2.5, "-o", d / "m.json")
-    # 1 mm knots, as auto chooses on this run (tests/test_fieldmap.py tests the choice)
+    # 1 mm knots, as auto chooses on this run (test_auto_knot_spacing_is_scored_with_the_head)
     cal = ("calibrate", "--reference", log, "--kind", "field", "--model", d / "m.json", "--map-step-mm", 1)
     r = _run(*cal, "-o", d / "cal.json")
     return {
@@ -87,6 +87,7 @@ def calibrated(request, tmp_path_factory):
         "model": load_model(d / "cal.json"),
         "doc": json.loads((d / "cal.json").read_text()),
         "stderr": r.output,
+        "paths": (log, d / "m.json"),
     }
 
 
@@ -124,6 +125,24 @@ def test_model_json_carries_the_head_and_reads_as_the_head(calibrated):
         r = (h - lg.readings_v)[inside][:, 2 * si : 2 * si + 2]
         assert np.sqrt(np.mean(r**2)) < 1.3e-3
     assert "axes at" in calibrated["stderr"] and "tilts" in calibrated["stderr"]
+
+
+def test_auto_knot_spacing_is_scored_with_the_head(calibrated, tmp_path):
+    """``--map-step-mm auto`` (the default) on a turning run scores each spacing with the
+    head's parameters fitted beside the maps.  Scored on the maps alone, the readings that
+    depend on the heading through the head's axes, tilts and position count as misfit at
+    every spacing (this superposed run held out 7.8 mV at 1 mm against 8.6 at 1.4 mm on the
+    maps alone, 4.8 against 6.1 with the head), and on the superposed zigzag
+    of ``benchmarks/calibration.py`` the choice stopped at 1.4 mm, where 1 mm takes a held-out
+    circle from 1.65 / 2.08 to 1.16 / 1.28 times the bound (ekf)."""
+    log, model = calibrated["paths"]
+    _run("calibrate", "--reference", log, "--kind", "field", "--model", model, "-o", tmp_path / "auto.json")
+    sc = json.loads((tmp_path / "auto.json").read_text())["residual_map"]["info"]["step_choice"]
+    held = {t["step_mm"]: t["holdout_rms_v"] for t in sc["tried"]}
+    assert sc["chosen_mm"] == 1.0, held
+    assert held[1.0] < 0.9 * held[1.4], held
+    # and the held-out residual the choice saw is the one the maps at 1 mm report
+    assert held[1.0] == pytest.approx(calibrated["doc"]["residual_map"]["info"]["holdout_score_v"], rel=1e-9)
 
 
 def test_schema_holds_the_sensor_model_fields(calibrated):
