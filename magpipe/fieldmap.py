@@ -118,12 +118,12 @@ class FieldCalResult:
         )
         sc = inf.get("step_choice")
         if sc:
-            tried = ", ".join(f"{t['step_mm']:g} mm {1e3 * t['holdout_rms_v']:.2f} mV" for t in sc["tried"])
+            tried = ", ".join(f"{t['step_mm']:g} mm {1e3 * t['score_v']:.2f} mV" for t in sc["tried"])
             ls = [v for v in sc["line_spacing_mm"].values() if v is not None]
             lines.append(
                 f"knot spacing auto: gap {sc['gap_mm']:g} mm, line spacing "
                 + (f"{max(ls):.2f} mm" if ls else "unknown")
-                + f"; held out {tried} -> {sc['chosen_mm']:g} mm"
+                + f"; held out (between passes and next to samples) {tried} -> {sc['chosen_mm']:g} mm"
             )
         for sid, cov in inf.get("coverage", {}).items():
             if cov["hole_cells"] or cov["map_cells_short"]:
@@ -191,7 +191,8 @@ def fit_field_map(
         :data:`~magpipe.fieldmap_coverage.STEP_LADDER` from half the run's line spacing
         (see :func:`~magpipe.fieldmap_coverage.step_candidates`) up to the gap (the field's
         finest detail is about the gap wide), coarse to fine while the held-out residual
-        falls, and keeps the one with the smallest
+        (:func:`_step_score`, with the head's model fitted where the run turns) falls by 3 %,
+        and keeps the one with the smallest
     smooth : float or ``"auto"``: curvature weight relative to the mean data weight per
         coefficient; ``auto`` tries :data:`~magpipe.fieldmap_lsq.SMOOTH_CANDIDATES` per sensor
         (and further decades up to :data:`~magpipe.fieldmap_lsq.SMOOTH_RANGE` while the best
@@ -265,10 +266,11 @@ def fit_field_map(
                     "step_mm": st,
                     "holdout_rms_v": r.info["holdout_score_v"],
                     "holdout_rows_rms_v": r.info["holdout_rows_score_v"],
+                    "score_v": _step_score(r.info),
                 }
             )
-            if res is None or r.info["holdout_score_v"] < res.info["holdout_score_v"]:
-                better = res is None or r.info["holdout_score_v"] < STEP_GAIN * res.info["holdout_score_v"]
+            if res is None or _step_score(r.info) < _step_score(res.info):
+                better = res is None or _step_score(r.info) < STEP_GAIN * _step_score(res.info)
                 res = r
                 if not better:
                     break
@@ -456,6 +458,16 @@ def _fit_at(
     gains = gain if any(two_axis) else None
     new = replace(base, residual_map=rmap, noise_v=noise, fit_info=fit_info, gain=gains, **extra)
     return FieldCalResult(new, info)
+
+
+def _step_score(info):
+    """A knot spacing's score: the held-out residuals between passes (stretches of track held
+    out) and next to the samples (every 5th row) in quadrature, as a held-out run meets both.
+    Between passes alone, a turning zigzag's 1.4 and 1 mm knots scored alike (4.08 and 4.06 mV)
+    where next to the samples 1 mm was 11 % better; on a smooth field, 1.4 mm beat 2 mm by
+    0.1 % between passes and lost by 0.2 % next to the samples.  Next to the samples alone
+    cannot see the holes."""
+    return float(np.hypot(info["holdout_score_v"], info["holdout_rows_score_v"]) / np.sqrt(2.0))
 
 
 def _rms(ne, c, folds):

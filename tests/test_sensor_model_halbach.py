@@ -141,8 +141,11 @@ def test_auto_knot_spacing_is_scored_with_the_head(calibrated, tmp_path):
     held = {t["step_mm"]: t["holdout_rms_v"] for t in sc["tried"]}
     assert sc["chosen_mm"] == 1.0, held
     assert held[1.0] < 0.9 * held[1.4], held
-    # and the held-out residual the choice saw is the one the maps at 1 mm report
-    assert held[1.0] == pytest.approx(calibrated["doc"]["residual_map"]["info"]["holdout_score_v"], rel=1e-9)
+    # and the held-out residuals the choice saw are those the maps at 1 mm report
+    info = calibrated["doc"]["residual_map"]["info"]
+    assert held[1.0] == pytest.approx(info["holdout_score_v"], rel=1e-9)
+    score = np.hypot(info["holdout_score_v"], info["holdout_rows_score_v"]) / np.sqrt(2)
+    assert sc["tried"][-1]["score_v"] == pytest.approx(score, rel=1e-9)
 
 
 def test_schema_holds_the_sensor_model_fields(calibrated):
