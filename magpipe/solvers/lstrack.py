@@ -161,7 +161,6 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
     sc_a = borrow(work.a)
     sc = (borrow(work.step), borrow(work.trial), sc_g, borrow(work.g1), sc_a, borrow(work.a1))
     pred = borrow(work.pred)
-    alt = borrow(work.alt)
     diag = borrow(work.diag)
     for i in range(n):
         for c in range(n_ch):  # a copy, not a view: a view costs a reference count
@@ -292,57 +291,11 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
             if not bad and np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit:
                 bad = True
         if bad and lock:
-            # re-acquire around the prediction and keep whichever explains the readings best
-            c_alt, amb, it2 = acquire_near(
-                mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws, decide
+            cost, n_use, flags, ambiguous, jumped, bad, it2 = _reacquire(
+                mode, n_use, cost, flags, limit, decide, st, m, work, rejected, events
             )
             iters += it2
-            events[C.E_REACQUIRED] += 1
             acquired = True
-            if c_alt < cost:
-                for q in range(3):
-                    pose[q] = alt[q]
-                cost = c_alt
-                ambiguous = amb
-                jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
-            # the re-acquired pose may still carry one outlier channel (a spike that failed
-            # the residual check): drop it as at a tracked sample, once
-            predict_m(pose, m, h, jac, outside, ws)
-            worst, zmax, z2 = worst_channel(v, h, inv_var, use)
-            if (flags & C.F_REJECTED) == 0 and n_use > min_ch and worst >= 0 and zmax > outlier_gate:
-                n_use -= 1
-                dof_left = max(n_use - n_dof, 1)
-                flags |= C.F_REJECTED
-                cost, it2, conv = reject_and_refine(
-                    worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
-                )
-                iters += it2
-            # one spiked channel may have been explained by a pose away from the motion:
-            # the prediction with one channel out wins where it fits the rest, the channel
-            # left out is an outlier there, and it lies nearer the prediction
-            if (flags & C.F_REJECTED) == 0 and n_use > min_ch:
-                c_out, c_cost, p_out = one_out(
-                    mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc
-                )
-                if c_out >= 0 and c_cost / max(n_use - 1 - n_dof, 1) <= gate:
-                    d_out = np.hypot(p_out[0] - pred[0], p_out[1] - pred[1])
-                    predict_m(p_out, m, h, jac, outside, ws)
-                    z_out = abs(v[c_out] - h[c_out]) * np.sqrt(inv_var[c_out])
-                    nearer = d_out < np.hypot(pose[0] - pred[0], pose[1] - pred[1])
-                    if z_out > outlier_gate and d_out <= limit and (bad or nearer):
-                        for q in range(3):
-                            pose[q] = p_out[q]
-                        use[c_out] = False
-                        rejected[c_out] += 1
-                        n_use -= 1
-                        dof_left = max(n_use - n_dof, 1)
-                        flags |= C.F_REJECTED
-                        cost = c_cost
-                        jumped = False
-            predict_m(pose, m, h, jac, outside, ws)
-            normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
-            inverse_diag(sc_a, n_dof, diag)
-            bad = cost / dof_left > gate
         if acquired:
             flags |= C.F_ACQUIRED
         if ambiguous:
@@ -390,3 +343,78 @@ def ls_track(mode, t, readings, inv_var_in, m, st, carry, out, rejected, events,
         carry[K_NPREV] = min(carry[K_NPREV] + 1.0, 2.0) if (lock and not jumped) else 1.0
         carry[K_LOCK] = 1.0
         carry[K_GAP] = 0.0
+
+
+@njit(cache=True)  # not inlined: rare (a locked sample that failed its checks); the loop stays small
+def _reacquire(mode, n_use, cost, flags, limit, decide, st, m, work, rejected, events):
+    """A locked sample whose fix failed its checks (``cost``, ``flags`` so far): acquired
+    again around the prediction (``work.pred``) and the fix that explains the readings best
+    kept in ``work.pose``; then one outlier channel dropped if one is left, or the
+    prediction's fix with one channel out taken where it fits the rest and lies nearer the
+    motion (a spike explained by a pose away from it).
+
+    Returns (cost, channels used, flags, ambiguous, jumped, bad, iterations).
+    """
+    v = borrow(work.v)
+    inv_var = borrow(work.iv)
+    use = borrow(work.use)
+    h = borrow(work.h)
+    jac = borrow(work.jac)
+    outside = borrow(work.outside)
+    ws = borrow(work.ws)
+    pose = borrow(work.pose)
+    pred = borrow(work.pred)
+    alt = borrow(work.alt)
+    diag = borrow(work.diag)
+    sc_g = borrow(work.g)
+    sc_a = borrow(work.a)
+    sc = (borrow(work.step), borrow(work.trial), sc_g, borrow(work.g1), sc_a, borrow(work.a1))
+    n_dof = int(st[C.S_DOF])
+    outlier_gate = st[C.S_OUTLIER_GATE]
+    min_ch = int(st[C.S_MIN_CHANNELS])
+    ambiguous = False
+    jumped = False
+    c_alt, amb, iters = acquire_near(
+        mode, v, inv_var, use, n_dof, pred, st, m, h, jac, outside, alt, ws, decide
+    )
+    events[C.E_REACQUIRED] += 1
+    if c_alt < cost:
+        for q in range(3):
+            pose[q] = alt[q]
+        cost = c_alt
+        ambiguous = amb
+        jumped = np.hypot(pose[0] - pred[0], pose[1] - pred[1]) > limit
+    # the re-acquired pose may still carry one outlier channel (a spike that failed
+    # the residual check): drop it as at a tracked sample, once
+    predict_m(pose, m, h, jac, outside, ws)
+    worst, zmax, z2 = worst_channel(v, h, inv_var, use)
+    if (flags & C.F_REJECTED) == 0 and n_use > min_ch and worst >= 0 and zmax > outlier_gate:
+        n_use -= 1
+        flags |= C.F_REJECTED
+        cost, it2, _ = reject_and_refine(
+            worst, mode, v, inv_var, use, pose, n_dof, st, m, h, jac, outside, ws, rejected, sc
+        )
+        iters += it2
+    # one spiked channel may have been explained by a pose away from the motion: the
+    # prediction's fix with one channel out wins where it fits the rest, the channel left
+    # out is an outlier there, and the motion reaches it
+    if (flags & C.F_REJECTED) == 0 and n_use > min_ch:
+        c_out, c_cost, p_out = one_out(mode, v, inv_var, use, pred, n_dof, st, m, h, jac, outside, ws, sc)
+        if c_out >= 0 and c_cost / max(n_use - 1 - n_dof, 1) <= st[C.S_RES_GATE]:
+            d_out = np.hypot(p_out[0] - pred[0], p_out[1] - pred[1])
+            predict_m(p_out, m, h, jac, outside, ws)
+            z_out = abs(v[c_out] - h[c_out]) * np.sqrt(inv_var[c_out])
+            if z_out > outlier_gate and d_out <= limit:
+                for q in range(3):
+                    pose[q] = p_out[q]
+                use[c_out] = False
+                rejected[c_out] += 1
+                n_use -= 1
+                flags |= C.F_REJECTED
+                cost = c_cost
+                jumped = False
+    predict_m(pose, m, h, jac, outside, ws)
+    normal_equations_into(v, h, jac, inv_var, use, n_dof, 0.0, sc_a, sc_g)
+    inverse_diag(sc_a, n_dof, diag)
+    bad = cost / max(n_use - n_dof, 1) > st[C.S_RES_GATE]
+    return cost, n_use, flags, ambiguous, jumped, bad, iters
