@@ -19,7 +19,9 @@ equations), so memory stays bounded.  The log's ``z_mm``, if any, is not used: t
 map holds at the model's gap.
 
 Never extrapolated: each sensor's grid covers only a rectangle of cells
-(``step_mm`` square) that each hold at least ``min_count`` of its samples.  The
+(``step_mm`` square) it swept: each holds at least ``min_count`` of its samples, or lies in
+a gap of up to two cells between such cells (the cells farther than the hole distance
+from every sample are holes, flagged as outside).  The
 model format stores one grid shape for all sensors, so the rectangle is the
 largest size that fits inside every sensor's covered cells, placed per sensor.  A
 sensor outside its rectangle gets no correction and the solvers flag the sample
@@ -464,9 +466,8 @@ def _step_score(info):
     """A knot spacing's score: the held-out residuals between passes (stretches of track held
     out) and next to the samples (every 5th row) in quadrature, as a held-out run meets both.
     Between passes alone, a turning zigzag's 1.4 and 1 mm knots scored alike (4.08 and 4.06 mV)
-    where next to the samples 1 mm was 11 % better; on a smooth field, 1.4 mm beat 2 mm by
-    0.1 % between passes and lost by 0.2 % next to the samples.  Next to the samples alone
-    cannot see the holes."""
+    where next to the samples 1 mm was 11 % better.  Next to the samples alone cannot see the
+    holes."""
     return float(np.hypot(info["holdout_score_v"], info["holdout_rows_score_v"]) / np.sqrt(2.0))
 
 

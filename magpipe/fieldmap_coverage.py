@@ -24,6 +24,7 @@ __all__ = [
     "hole_distance",
     "far_cells",
     "Track",
+    "MAP_CLOSE",
     "covered_cells",
     "largest_common_rectangle",
     "place_rectangle",
@@ -40,7 +41,14 @@ HOLE_GAP_FRACTION = 0.3  # a map cell whose centre lies farther than this many g
 HOLE_STEP_FRACTION = 0.75  # this many knot steps, from every sample of its sensor is a hole:
 # flagged outside (the field's detail is about a gap wide; the spline bridges a gap of about
 # a knot step between samples)
-_CLOSE = 1  # cells of the closing that bridges gaps between raster lines
+# cells of the closing that bridges gaps between passes (up to twice as many cells) when the
+# maps' rectangle is chosen.  2 mapped 40 x 50 mm instead of 23 x 42 of a zigzag turning +-5 deg
+# (its far sensors' passes lie up to 2.7 mm apart; 58 % of its samples in the fit instead of
+# 30 %, a held-out circle's y 1.53 -> 1.32x the bound, benchmarks/calibration.py), but on the
+# bundled raster it took in ragged edges whose maps are poorly determined: outside them the
+# ekf lost the held-out circle by 4.5 mm.  Kept at 1 until a sample next to a hole or an edge is
+# flagged by the spline's whole support.
+MAP_CLOSE = 1
 _TRACK_MM = 0.2
 _TRACK_MAX = 400_000
 
@@ -139,14 +147,15 @@ class Track:
         return float(np.quantile(d, 0.9)) if len(d) > 0.2 * len(q) else float("nan")
 
 
-def covered_cells(counts, min_count):
-    """Cells (nx, ny) counted as swept: at least min_count samples, gaps of up to two cells
-    between swept cells bridged (a morphological closing), never grown outwards."""
+def covered_cells(counts, min_count, close=1):
+    """Cells (nx, ny) counted as swept: at least min_count samples, gaps of up to
+    ``2 * close`` cells between swept cells bridged (a morphological closing), never grown
+    outwards (the field maps' rectangle: :data:`MAP_CLOSE`)."""
     from scipy.ndimage import binary_closing
 
-    m = np.pad(counts >= min_count, _CLOSE + 1)
-    m = binary_closing(m, structure=np.ones((3, 3), bool), iterations=_CLOSE)
-    return m[_CLOSE + 1 : -_CLOSE - 1, _CLOSE + 1 : -_CLOSE - 1]
+    m = np.pad(counts >= min_count, close + 1)
+    m = binary_closing(m, structure=np.ones((3, 3), bool), iterations=close)
+    return m[close + 1 : -close - 1, close + 1 : -close - 1]
 
 
 def largest_common_rectangle(masks):

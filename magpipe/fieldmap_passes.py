@@ -20,7 +20,7 @@ from .errors import InputError, ModelError
 from .field.basis import sensor_world_xy
 from .field.bspline import grid_cells
 from .field.model import check_model_fits_log
-from .fieldmap_coverage import Track, covered_cells, largest_common_rectangle, place_rectangle
+from .fieldmap_coverage import MAP_CLOSE, Track, covered_cells, largest_common_rectangle, place_rectangle
 from .fieldmap_lsq import NormalEquations, batches, design_rows, pose_batches, ref_poses
 
 __all__ = ["Extent", "Cells", "Sums", "sweep_extent", "cell_grid", "normal_equations"]
@@ -117,7 +117,7 @@ def cell_grid(source, sensors, lo, hi, step, min_count, path):
         n = counts[si]
         ss = th_sq[si] - np.where(n > 0, th_sum[si] ** 2 / np.maximum(n, 1), 0.0)
         th_within[si] = np.sqrt(max(ss[n > 1].sum(), 0.0) / max(int((n[n > 1] - 1).sum()), 1))
-    masks = [covered_cells(c, int(min_count)) for c in counts]
+    masks = [covered_cells(c, int(min_count), MAP_CLOSE) for c in counts]
     w, h = largest_common_rectangle(masks)
     if w < 1 or h < 1:
         raise ModelError(

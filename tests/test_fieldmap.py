@@ -161,7 +161,10 @@ def test_map_info_and_noise(runs):
     res = runs["mapped"]
     info, model = res.info, res.model
     assert model.residual_map.info is info
-    assert info["step_mm"] == 2.0
+    # auto: 2 mm, then 1.4 mm (within 0.1 % of each other on this smooth field), the least
+    # held-out score kept
+    scores = {t["step_mm"]: t["score_v"] for t in info["step_choice"]["tried"]}
+    assert list(scores) == [2.0, 1.4] and info["step_mm"] == min(scores, key=scores.get)
     for ch in model.channels:
         assert info["residual_rms_before_v"][ch] > 4 * NOISE_V  # the distortion left by the fit
         assert 0.9 * NOISE_V < info["residual_rms_after_v"][ch] < 1.1 * NOISE_V

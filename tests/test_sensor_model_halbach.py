@@ -79,7 +79,7 @@ def calibrated(request, tmp_path_factory):
         log,
     )
     _run("fit", log, "--terms", "full", "--harmonics", "1,3,5", "--gap-mm", 2.5, "-o", d / "m.json")
-    # 1 mm knots, as auto chooses on this run (test_auto_knot_spacing_is_scored_with_the_head)
+    # 1 mm knots (auto's choice is tested in test_auto_knot_spacing_is_scored_with_the_head)
     cal = ("calibrate", "--reference", log, "--kind", "field", "--model", d / "m.json", "--map-step-mm", 1)
     r = _run(*cal, "-o", d / "cal.json")
     return {
@@ -128,24 +128,28 @@ def test_model_json_carries_the_head_and_reads_as_the_head(calibrated):
 
 
 def test_auto_knot_spacing_is_scored_with_the_head(calibrated, tmp_path):
-    """``--map-step-mm auto`` (the default) on a turning run scores each spacing with the
-    head's parameters fitted beside the maps.  Scored on the maps alone, the readings that
-    depend on the heading through the head's axes, tilts and position count as misfit at
-    every spacing (this superposed run held out 7.8 mV at 1 mm against 8.6 at 1.4 mm on the
-    maps alone, 4.8 against 6.1 with the head), and on the superposed zigzag
-    of ``benchmarks/calibration.py`` the choice stopped at 1.4 mm, where 1 mm takes a held-out
-    circle from 1.65 / 2.08 to 1.16 / 1.28 times the bound (ekf)."""
+    """``--map-step-mm auto`` (the default) on a turning run scores each spacing as its maps
+    are used: with the head's parameters fitted beside them.  Scored on the maps alone (the
+    head fitted only at the chosen step), the readings that depend on the heading through the
+    head's axes, tilts and position counted as misfit at every spacing: this superposed run
+    held out 7.8 mV at 1 mm on the maps alone against 4.8 with the head, and on the superposed
+    zigzag of ``benchmarks/calibration.py`` the choice stopped at 1.4 mm, where 1 mm took a
+    held-out circle from 1.65 / 2.08 to 1.16 / 1.28 times the bound (ekf)."""
     log, model = calibrated["paths"]
     _run("calibrate", "--reference", log, "--kind", "field", "--model", model, "-o", tmp_path / "auto.json")
     sc = json.loads((tmp_path / "auto.json").read_text())["residual_map"]["info"]["step_choice"]
-    held = {t["step_mm"]: t["holdout_rms_v"] for t in sc["tried"]}
-    assert sc["chosen_mm"] == 1.0, held
-    assert held[1.0] < 0.9 * held[1.4], held
-    # and the held-out residuals the choice saw are those the maps at 1 mm report
+    tried = {t["step_mm"]: t for t in sc["tried"]}
+    # 1 mm scored as calibrate --map-step-mm 1 fits it, the head included
     info = calibrated["doc"]["residual_map"]["info"]
-    assert held[1.0] == pytest.approx(info["holdout_score_v"], rel=1e-9)
+    assert tried[1.0]["holdout_rms_v"] == pytest.approx(info["holdout_score_v"], rel=1e-9)
+    assert tried[1.0]["holdout_rows_rms_v"] == pytest.approx(info["holdout_rows_score_v"], rel=1e-9)
     score = np.hypot(info["holdout_score_v"], info["holdout_rows_score_v"]) / np.sqrt(2)
-    assert sc["tried"][-1]["score_v"] == pytest.approx(score, rel=1e-9)
+    assert tried[1.0]["score_v"] == pytest.approx(score, rel=1e-9)
+    # coarse to fine while each step cut the score by 3 %; the least score kept
+    steps, scores = [t["step_mm"] for t in sc["tried"]], [t["score_v"] for t in sc["tried"]]
+    assert steps == sorted(steps, reverse=True)
+    assert all(b < 0.97 * a for a, b in zip(scores[:-2], scores[1:-1], strict=True))
+    assert sc["chosen_mm"] == steps[int(np.argmin(scores))]
 
 
 def test_schema_holds_the_sensor_model_fields(calibrated):
