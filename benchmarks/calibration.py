@@ -49,7 +49,16 @@ HEAD = (
     "--noise-mv 1 --offset-mv 20 --gain-error 0.02 --sensor-pos-error-mm 0.1 --axis-error-deg 1 "
     "--tilt-deg 1 --uniform-errors --sensor-seed 3"
 ).split()
-SEEDS = {"raster": 21, "zz0": 22, "zz5": 23, "zz5d": 28, "steps": 24, "steps5": 25, "circle5": 26, "leave": 27}
+SEEDS = {
+    "raster": 21,
+    "zz0": 22,
+    "zz5": 23,
+    "zz5d": 28,
+    "steps": 24,
+    "steps5": 25,
+    "circle5": 26,
+    "leave": 27,
+}
 
 # (maps, held-out run, dof, target rmse / bound, target max um) of the issue's "done when"
 CASES = [
@@ -100,7 +109,13 @@ def trajectory(name, path):
     elif name == "circle5":
         t = np.arange(0.0, 20.0, 1 / RATE)
         w = 2 * np.pi * 2 / 20.0
-        _csv(path, t, 26.9 + 1.5 * np.cos(w * t), 28 + 1.5 * np.sin(w * t), np.deg2rad(3.0) * np.sin(0.5 * w * t))
+        _csv(
+            path,
+            t,
+            26.9 + 1.5 * np.cos(w * t),
+            28 + 1.5 * np.sin(w * t),
+            np.deg2rad(3.0) * np.sin(0.5 * w * t),
+        )
     elif name == "leave":
         t = np.arange(0.0, 20.0, 1 / RATE)
         _csv(path, t, 25 + 120 * _smooth(t / 20.0), np.full_like(t, 25.0), np.zeros_like(t))
@@ -118,7 +133,19 @@ def simulate(work, pattern, name):
         else:
             trajectory(name, work / f"{name}.csv")
             traj = [work / f"{name}.csv"]
-        _mp("simulate", "--trajectory", *traj, "--pattern", pattern, *ARRAY, *HEAD, "--seed", SEEDS[name], "-o", out)
+        _mp(
+            "simulate",
+            "--trajectory",
+            *traj,
+            "--pattern",
+            pattern,
+            *ARRAY,
+            *HEAD,
+            "--seed",
+            SEEDS[name],
+            "-o",
+            out,
+        )
     return out
 
 
@@ -130,15 +157,41 @@ def _start(log):
 def estimate(work, log, model, solver, dof, out):
     if not out.exists():
         x0, y0 = _start(log)
-        _mp("estimate", log, "--model", model, "--solver", solver, "--dof", dof, "-q",
-            "--start-x-mm", x0, "--start-y-mm", y0, "-o", out)
+        _mp(
+            "estimate",
+            log,
+            "--model",
+            model,
+            "--solver",
+            solver,
+            "--dof",
+            dof,
+            "-q",
+            "--start-x-mm",
+            x0,
+            "--start-y-mm",
+            y0,
+            "-o",
+            out,
+        )
     return out
 
 
 def report(work, traj, log, name):
     js = work / f"{name}.json"
     if not js.exists():
-        _mp("report", traj, "--reference", log, "--noise-mv", 1, "-o", work / f"{name}_report.parquet", "--json", js)
+        _mp(
+            "report",
+            traj,
+            "--reference",
+            log,
+            "--noise-mv",
+            1,
+            "-o",
+            work / f"{name}_report.parquet",
+            "--json",
+            js,
+        )
     return json.loads(js.read_text())["runs"][0]
 
 
@@ -152,20 +205,41 @@ def _axes(run):
 
 def prepare(work, pattern, pool):
     """Logs, the plain model and both maps of one pattern."""
-    logs = dict(zip(SEEDS, pool.map(lambda n: simulate(work, pattern, n), SEEDS)))
+    logs = dict(zip(SEEDS, pool.map(lambda n: simulate(work, pattern, n), SEEDS), strict=True))
     model = work / "model.json"
     if not model.exists():
-        _mp("fit", logs["raster"], "--terms", "full", "--harmonics", "1,2,3,4,5,7,9", "--gap-mm", 2.5, "-o", model)
+        _mp(
+            "fit",
+            logs["raster"],
+            "--terms",
+            "full",
+            "--harmonics",
+            "1,2,3,4,5,7,9",
+            "--gap-mm",
+            2.5,
+            "-o",
+            model,
+        )
 
     def maps(z):
         out = work / f"maps_{z}.json"
         if not out.exists():
-            _mp("calibrate", "--reference", logs[z], "--kind", "field", "--model", model, "-o", out,
-                log=work / f"calibrate_{z}.txt")
+            _mp(
+                "calibrate",
+                "--reference",
+                logs[z],
+                "--kind",
+                "field",
+                "--model",
+                model,
+                "-o",
+                out,
+                log=work / f"calibrate_{z}.txt",
+            )
         return out
 
     zigzags = ("zz0", "zz5", "zz5d")
-    return logs, model, dict(zip(zigzags, pool.map(maps, zigzags)))
+    return logs, model, dict(zip(zigzags, pool.map(maps, zigzags), strict=True))
 
 
 def run_pattern(work, pattern, solvers, pool):
@@ -183,9 +257,20 @@ def run_pattern(work, pattern, solvers, pool):
         mx = [blk[a]["max"] for a in "xy"]
         sig = [blk[a].get("max_sigmas") for a in "xy"]
         ok = max(ratio) <= tr and max(mx) <= tm
-        return dict(pattern=pattern, maps=z, run=run, solver=s, valid=r["valid_share"], inside=share,
-                    rmse=[blk[a]["rmse"] for a in "xy"], ratio=ratio, max=mx, max_sigmas=sig,
-                    target=f"<= {tr}x, max <= {tm:g} um", ok=ok)
+        return dict(
+            pattern=pattern,
+            maps=z,
+            run=run,
+            solver=s,
+            valid=r["valid_share"],
+            inside=share,
+            rmse=[blk[a]["rmse"] for a in "xy"],
+            ratio=ratio,
+            max=mx,
+            max_sigmas=sig,
+            target=f"<= {tr}x, max <= {tm:g} um",
+            ok=ok,
+        )
 
     rows += list(pool.map(one, jobs))
 
@@ -194,14 +279,35 @@ def run_pattern(work, pattern, solvers, pool):
         tj = estimate(work, logs["leave"], maps["zz0"], s, 2, work / f"leave_{s}.parquet")
         r = report(work, tj, logs["leave"], f"leave_{s}")
         mx = max(r["accuracy"][a]["max"] for a in "xy")
-        rows.append(dict(pattern=pattern, maps="zz0", run="leave", solver=s, valid=r["valid_share"],
-                         max=[mx], target="every valid sample <= 500 um", ok=mx <= 500))
+        rows.append(
+            dict(
+                pattern=pattern,
+                maps="zz0",
+                run="leave",
+                solver=s,
+                valid=r["valid_share"],
+                max=[mx],
+                target="every valid sample <= 500 um",
+                ok=mx <= 500,
+            )
+        )
 
     # the 2D table from the zz0 maps on the plain model's nls fix of the steps run
     table = work / "table.parquet"
     if not table.exists():
-        _mp("calibrate", "--surface", "maps", "--maps", maps["zz0"], "--model", model, "--cell-mm", 0.25,
-            "-o", table)
+        _mp(
+            "calibrate",
+            "--surface",
+            "maps",
+            "--maps",
+            maps["zz0"],
+            "--model",
+            model,
+            "--cell-mm",
+            0.25,
+            "-o",
+            table,
+        )
     plain = estimate(work, logs["steps"], model, "nls", 2, work / "steps_plain_nls.parquet")
     cal = work / "steps_table_nls.parquet"
     if not cal.exists():
@@ -209,10 +315,19 @@ def run_pattern(work, pattern, solvers, pool):
     for name, tj in (("steps_plain_nls", plain), ("steps_table_nls", cal)):
         r = report(work, tj, logs["steps"], name)
         rm = [r["accuracy"][a]["rmse"] for a in "xy"]
-        rows.append(dict(pattern=pattern, maps="table" if "table" in name else "none", run="steps",
-                         solver="nls", valid=r["valid_share"], rmse=rm,
-                         ratio=[r["accuracy"][a]["efficiency"] for a in "xy"],
-                         target="rmse <= 10 um" if "table" in name else "", ok=max(rm) <= 10 if "table" in name else None))
+        rows.append(
+            dict(
+                pattern=pattern,
+                maps="table" if "table" in name else "none",
+                run="steps",
+                solver="nls",
+                valid=r["valid_share"],
+                rmse=rm,
+                ratio=[r["accuracy"][a]["efficiency"] for a in "xy"],
+                target="rmse <= 10 um" if "table" in name else "",
+                ok=max(rm) <= 10 if "table" in name else None,
+            )
+        )
     return rows
 
 
@@ -236,13 +351,27 @@ def main(argv=None):
         for p in a.patterns.split(","):
             rows += run_pattern(a.work / p, p, a.solvers.split(","), pool)
     (a.work / "results.json").write_text(json.dumps(rows, indent=1))
-    print("| pattern | maps | run | solver | inside | RMSE x / y (um) | / bound | max (um) | max / own bound | target | |")
+    head = (
+        "pattern",
+        "maps",
+        "run",
+        "solver",
+        "inside",
+        "RMSE x / y (um)",
+        "/ bound",
+        "max (um)",
+        "max / own bound",
+    )
+    print("| " + " | ".join(head) + " | target | |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         ok = {True: "ok", False: "OVER", None: ""}[r["ok"]]
-        print(f"| {r['pattern']} | {r['maps']} | {r['run']} | {r['solver']} | {_fmt(r.get('inside'), '{:.0%}')} "
-              f"| {_fmt(r.get('rmse'))} | {_fmt(r.get('ratio'))} | {_fmt(r.get('max'), '{:.1f}')} "
-              f"| {_fmt(r.get('max_sigmas'), '{:.1f}')} | {r['target']} | {ok} |")
+        print(
+            f"| {r['pattern']} | {r['maps']} | {r['run']} | {r['solver']} "
+            f"| {_fmt(r.get('inside'), '{:.0%}')} "
+            f"| {_fmt(r.get('rmse'))} | {_fmt(r.get('ratio'))} | {_fmt(r.get('max'), '{:.1f}')} "
+            f"| {_fmt(r.get('max_sigmas'), '{:.1f}')} | {r['target']} | {ok} |"
+        )
     print(f"\n{sum(r['ok'] is True for r in rows)} of {sum(r['ok'] is not None for r in rows)} targets met")
 
 
