@@ -319,9 +319,7 @@ def _at_run_gap(base, z_lo, z_hi, path):
     return base.with_gap(z_run), {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
 
 
-def _fit_at(
-    source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm
-):
+def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm):
     """The maps at one knot spacing (passes 2 and 3 and the solve) over the run's extent
     ``ext`` (pass 1, :class:`~magpipe.fieldmap_passes.Extent`): a FieldCalResult."""
     from .field.model import model_fingerprint
