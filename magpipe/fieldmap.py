@@ -257,8 +257,9 @@ def fit_field_map(
         for st in cands:  # coarse to fine: stop once a finer step no longer helps
             # each step scored with the head's model where the run turns: on the maps alone
             # the head's heading-dependent readings count as misfit at every step, and the
-            # choice stops too coarse (1.4 mm where 1 mm halves the held-out residual of a
-            # turning zigzag, benchmarks/calibration.py)
+            # choice stopped too coarse (1.4 mm on a superposed +-5 deg zigzag, where 1 mm took
+            # a held-out circle from 1.65 / 2.08 to 1.16 / 1.28x the bound,
+            # benchmarks/calibration.py)
             try:
                 r = _fit_at(source, base, st, **common)
             except ModelError:  # too fine for the run's coverage

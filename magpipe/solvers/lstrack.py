@@ -350,8 +350,8 @@ def _reacquire(mode, n_use, cost, flags, limit, decide, st, m, work, rejected, e
     """A locked sample whose fix failed its checks (``cost``, ``flags`` so far): acquired
     again around the prediction (``work.pred``) and the fix that explains the readings best
     kept in ``work.pose``; then one outlier channel dropped if one is left, or the
-    prediction's fix with one channel out taken where it fits the rest and lies nearer the
-    motion (a spike explained by a pose away from it).
+    prediction's fix with one channel out taken where it fits the rest and the motion reaches
+    it (a spike explained by a pose away from the motion).
 
     Returns (cost, channels used, flags, ambiguous, jumped, bad, iterations).
     """
