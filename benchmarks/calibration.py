@@ -41,8 +41,9 @@ import numpy as np
 import pandas as pd
 
 RATE = 300.0
+GAP_MM = 2.5  # --gap-mm
 ARRAY = (
-    "--field halbach --gap-mm 2.5 --remanence-spread 0.01 --direction-error-deg 1 "
+    "--field halbach --remanence-spread 0.01 --direction-error-deg 1 "
     "--magnet-pos-error-mm 0.05 --magnet-seed 7"
 ).split()
 HEAD = (
@@ -140,6 +141,8 @@ def simulate(work, pattern, name):
             "--pattern",
             pattern,
             *ARRAY,
+            "--gap-mm",
+            GAP_MM,
             *HEAD,
             "--seed",
             SEEDS[name],
@@ -216,7 +219,7 @@ def prepare(work, pattern, pool):
             "--harmonics",
             "1,2,3,4,5,7,9",
             "--gap-mm",
-            2.5,
+            GAP_MM,
             "-o",
             model,
         )
@@ -340,17 +343,23 @@ def _fmt(v, f="{:.2f}"):
 
 
 def main(argv=None):
+    global GAP_MM
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path(__file__).parent / ".calibration")
     ap.add_argument("--patterns", default="crossed,superposed")
     ap.add_argument("--solvers", default="nls,glsdc,ekf,ukf")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument(
+        "--gap-mm", type=float, default=GAP_MM, help="the array's gap (work in a folder of its own)"
+    )
     a = ap.parse_args(argv)
+    GAP_MM = a.gap_mm
     rows = []
     with ThreadPoolExecutor(a.jobs) as pool:
         for p in a.patterns.split(","):
-            rows += run_pattern(a.work / p, p, a.solvers.split(","), pool)
-    (a.work / "results.json").write_text(json.dumps(rows, indent=1))
+            work = a.work if a.gap_mm == 2.5 else a.work / f"gap{a.gap_mm:g}"
+            rows += run_pattern(work / p, p, a.solvers.split(","), pool)
+    (work / "results.json").write_text(json.dumps(rows, indent=1))
     head = (
         "pattern",
         "maps",
