@@ -397,6 +397,28 @@ def _count_rejected(rejected, w):
     return any_
 
 
+@njit(cache=True, inline="always")
+def _lose_lock(lost, k, w, events):
+    """The lock is lost (counted once): the motion is unknown from here, so the last pose is
+    held rather than coasted on the velocity (a platen that leaves and comes back would
+    otherwise be looked for metres away).  Returns True (lost)."""
+    if not lost:
+        events[C.E_LOST] += 1
+        for q in range(k.dof):
+            w.x[k.iv + q] = 0.0
+    return True
+
+
+@njit(cache=True, inline="always")
+def _used_rms(v, n_use, w):
+    """RMS residual of the channels in use against the readings ``w.h0`` predicts."""
+    ss = 0.0
+    for c in range(v.shape[0]):
+        if w.use[c]:
+            ss += (v[c] - w.h0[c]) ** 2
+    return np.sqrt(ss / max(n_use, 1))
+
+
 @njit(cache=True, nogil=True)  # pieces of a log solve on threads (magpipe.parallel)
 def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected, events, work):
     """Filter a batch of samples (EKF or UKF by ``mode``); fills ``out``, updates ``carry``.
@@ -501,14 +523,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
                 flags |= C.F_PREDICTED
                 if bad >= k.lost_n:
                     fix = 3
-                    if not lost:
-                        lost = True
-                        events[C.E_LOST] += 1
-                        # the motion is unknown from here: hold the last pose rather than
-                        # coast on the velocity (a platen that leaves and comes back would
-                        # otherwise be looked for metres away)
-                        for q in range(k.dof):
-                            x[k.iv + q] = 0.0
+                    lost = _lose_lock(lost, k, w, events)
         elif fix > 0 and 0 < bad < k.lost_n:
             fix = 0  # a global fix failed a moment ago: retry every lost_n samples
             bad += 1
@@ -526,11 +541,7 @@ def kf_track(mode, t, readings, inv_var_in, m, mx, my, st, carry, out, rejected,
             if amb:
                 flags |= C.F_AMBIGUOUS
                 events[C.E_AMBIGUOUS] += 1
-            jres = 0.0
-            for c in range(v.shape[0]):
-                if w.use[c]:
-                    jres += (v[c] - w.h0[c]) ** 2
-            o[C.O_RES] = np.sqrt(jres / max(n_use, 1))
+            o[C.O_RES] = _used_rms(v, n_use, w)
             o[C.O_NIS] = cost
             valid = np.isfinite(cost) and cost / max(n_use - k.dof, 1) <= k.gate
             # the first fix starts the filter even where it misfits (the covariance says so;
