@@ -1,6 +1,7 @@
 """The CLI as users meet it: real files, exit codes, exact error text."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -97,6 +98,36 @@ def test_cached_kernels_load_without_numbas_compiler_registries(run, tmp_path):
     import pyarrow.parquet as pq
 
     assert pq.read_table(outs["light"]).equals(pq.read_table(outs["numba"]))
+
+
+def test_cached_kernels_load_their_bitcode_only_to_link(tmp_path):
+    """A cached kernel's bitcode is parsed only when something links against it
+    (magpipe.field.jit.lazy_shared_bitcode): the first load lists its symbols, the next uses
+    the list; a kernel compiled later that calls it still links and runs."""
+    (tmp_path / "lazymod.py").write_text(
+        "from numba import njit\n\n@njit(cache=True)\ndef f(x):\n    return 2.0 * x + 1.0\n"
+    )
+    env = {**os.environ, "MAGPIPE_CACHE_DIR": str(tmp_path / "cache"), "PYTHONPATH": str(tmp_path)}
+    code = (
+        "import magpipe.field.jit\n"
+        "from numba import njit\n"
+        "import lazymod\n"
+        "print(lazymod.f(3.0))\n"
+        "lib = lazymod.f.overloads[lazymod.f.signatures[0]].library\n"
+        "print(getattr(lib, '_magpipe_bitcode', None) is not None)\n"
+        "g = njit(lambda x: lazymod.f(x) + 1.0)\n"
+        "print(g(3.0), getattr(lib, '_magpipe_bitcode', None) is not None)\n"
+    )
+    outs = []
+    for _ in range(3):  # compiled, loaded by numba (symbols listed), loaded lazily
+        cmd = [sys.executable, "-c", code]
+        res = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert res.returncode == 0, res.stderr
+        outs.append(res.stdout.split())
+    assert outs[0] == ["7.0", "False", "8.0", "False"]
+    assert outs[1] == ["7.0", "False", "8.0", "False"]
+    assert outs[2] == ["7.0", "True", "8.0", "False"]  # parsed to link g, not before
+    assert len(list((tmp_path / "cache" / "numba-symbols").iterdir())) == 1
 
 
 def test_version(run):

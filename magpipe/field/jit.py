@@ -17,13 +17,19 @@ only numba's runtime.  :func:`light_cache_load` makes a cache load initialize th
 alone; a kernel that is not in the cache still compiles as before (numba's compiler
 refreshes the target itself).  Applied to the numba versions it was checked on (their
 ``Cache.load_overload`` has the shape it replaces); any other version runs unchanged.
+
+A cached kernel holds its machine code and, for linking it into code compiled later, its
+LLVM bitcode, which numba parses on every load (0.12 s of a ukf run's 0.2 s kernel load) to
+list the symbols it defines.  :func:`lazy_shared_bitcode` keeps that list beside magpipe's
+other caches (``numba-symbols/``, keyed by the digest of the machine code, written on the
+first load) and parses the bitcode only when something links against the kernel.
 """
 
 from __future__ import annotations
 
 import sys
 
-__all__ = ["preload_blas", "light_cache_load"]
+__all__ = ["preload_blas", "light_cache_load", "lazy_shared_bitcode"]
 
 _NAME = "scipy.linalg.cython_blas"
 
@@ -86,5 +92,91 @@ def light_cache_load():
     cache._magpipe_light = True
 
 
+def _symbols_file(object_code):
+    import hashlib
+
+    from ..cachedir import cache_dir
+
+    key = hashlib.blake2b(object_code, digest_size=20).hexdigest()
+    return cache_dir() / "numba-symbols" / key
+
+
+def _read_symbols(object_code):
+    """The symbols a cached kernel's bitcode defines, as the last load listed them, or None."""
+    try:
+        text = _symbols_file(object_code).read_text()
+    except (OSError, UnicodeDecodeError):
+        return None
+    names = text.split("\n")
+    if len(names) < 2 or names[-1] != "":  # a file cut short: no trailing newline
+        return None
+    return set(names[:-1])
+
+
+def _write_symbols(object_code, names):
+    """Keep ``names`` for the next load (written to a temporary file, then renamed); a cache
+    that cannot be written is no error."""
+    import os
+
+    try:
+        path = _symbols_file(object_code)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text("".join(f"{n}\n" for n in sorted(names)))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def lazy_shared_bitcode():
+    """Load cached kernels without parsing their bitcode until something links against it."""
+    try:
+        import numba
+        from llvmlite import binding as ll
+        from numba.core import codegen
+
+        ver = tuple(int(p) for p in numba.__version__.split(".")[:2])
+        lib = codegen.CPUCodeLibrary
+        if not (_CHECKED[0] <= ver <= _CHECKED[1]) or getattr(lib, "_magpipe_lazy", False):
+            return
+        numba_unserialize = lib._unserialize.__func__
+        numba_for_linking = lib._get_module_for_linking
+    except Exception:
+        return
+
+    def _unserialize(cls, codegen_, state):
+        name, kind, data = state
+        if kind != "object":
+            return numba_unserialize(cls, codegen_, state)
+        object_code, shared_bitcode = data
+        names = _read_symbols(object_code)
+        if names is None:  # numba's own load, and the list kept for the next one
+            self = numba_unserialize(cls, codegen_, state)
+            mod = self._shared_module
+            gvs = (gv for gs in (mod.functions, mod.global_variables) for gv in gs)
+            _write_symbols(object_code, {gv.name for gv in gvs if not gv.is_declaration})
+            return self
+        # numba's load (codegen.CPUCodeLibrary._unserialize), the bitcode kept unparsed
+        self = codegen_.create_library(name)
+        self.enable_object_caching()
+        self._set_compiled_object(object_code)
+        self._magpipe_bitcode = shared_bitcode
+        self._finalize_final_module()
+        codegen_._engine._defined_symbols |= names
+        return self
+
+    def _get_module_for_linking(self):
+        bitcode = getattr(self, "_magpipe_bitcode", None)
+        if bitcode is not None and self._shared_module is None:
+            self._shared_module = ll.parse_bitcode(bitcode)
+            self._magpipe_bitcode = None
+        return numba_for_linking(self)
+
+    lib._unserialize = classmethod(_unserialize)
+    lib._get_module_for_linking = _get_module_for_linking
+    lib._magpipe_lazy = True
+
+
 preload_blas()
 light_cache_load()
+lazy_shared_bitcode()
