@@ -96,6 +96,10 @@ def _prepare(model, solver_name, settings, noise_v, gap_mm):
             [max(float(before.get(c, n)), n) for c, n in zip(model.channels, model.noise_v, strict=True)]
         )
         st = np.concatenate([st, 1.0 / out_noise**2])
+        slope = model.residual_map.error_slope_v_per_mm
+        if slope is not None and model.residual_map.distance_mm is not None:
+            # inside the maps a channel's map error grows with its distance to the samples
+            st = np.concatenate([st, np.asarray(slope, float) ** 2])
     return model, solver, settings, st, inv_var
 
 

@@ -33,8 +33,9 @@ the uniform cubic B-spline weights of ``gu - iu``; inside iff ``0 <= iu`` and
 The parts: the spline's evaluation and taper in :mod:`magpipe.field.bspline`; where maps can
 go, the knot spacings tried and the coverage and identifiability reports in
 :mod:`magpipe.fieldmap_coverage`; the sparse least squares in :mod:`magpipe.fieldmap_lsq`;
-the head's physical model fitted with the maps in :mod:`magpipe.fieldmap_head`.  This module
-runs the passes over the log and assembles the model.
+the head's physical model fitted with the maps in :mod:`magpipe.fieldmap_head`; how far to
+trust the maps where a sensor is (its distance to the samples) in
+:mod:`magpipe.fieldmap_trust`.  This module runs the passes over the log and assembles the model.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ from .fieldmap_lsq import (
     solve_maps,
 )
 from .fieldmap_passes import cell_grid, normal_equations, sweep_extent
+from .fieldmap_trust import map_trust
 from .io.log import Log
 
 __all__ = [
@@ -147,6 +149,12 @@ class FieldCalResult:
                 f"  to fill the holes: a run whose passes lie at most {2 * inf['hole_distance_mm']:.2g} mm "
                 "apart at every sensor (a run that turns spreads them: a sensor r mm from the centre "
                 "moves r dtheta across them)"
+            )
+        if self.model.residual_map.error_slope_v_per_mm is not None:
+            slopes = zip(self.model.channels, self.model.residual_map.error_slope_v_per_mm, strict=True)
+            lines.append(
+                "maps' error with the distance to the samples (held out between passes; weighs the "
+                "channels): " + ", ".join(f"{ch} {1e3 * v:.2f}" for ch, v in slopes) + " mV/mm"
             )
         for sid, p in inf.get("sensor_model", {}).items():
             lines.append(
@@ -441,9 +449,9 @@ def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_p
         "over the last 3 (the plain model beyond); flagged outside from the fitted grid's edge"
     )
     holes = _holes(sensors, tracks, base.gap_mm, origin, step, w, h, shape, pad, info)
-    rmap = ResidualMap(
-        step_mm=step, origin_mm=origin - pad * step, coef=taper_pad(coef, pad), info=info, holes=holes
-    )
+    grid = (shape[0] + 2 * pad, shape[1] + 2 * pad)
+    dist, slopes = map_trust(lay, tracks, origin - pad * step, step, grid, block_mm, holdout_rms, noise_rms)
+    rmap = ResidualMap(step, origin - pad * step, taper_pad(coef, pad), info, holes, dist, slopes)
     # the solvers' noise: the residual of every 5th sample held out (what the map does next to
     # its samples; the stretches held out for the choices are the harder case of its holes),
     # never less than the residual on the data it was fitted to

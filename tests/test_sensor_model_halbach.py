@@ -46,15 +46,15 @@ def _run(*args):
     return r
 
 
-def _zigzag(path, turn_deg=5.0):
-    """60 passes 1 mm apart over one pitch plus 5 mm, 1 s a pass, the heading turning."""
-    t = np.arange(0.0, 60.0, 1 / RATE_HZ)
+def _zigzag(path, turn_deg=5.0, passes=60, y0_mm=-3.0):
+    """Passes 1 mm apart over one pitch plus 5 mm, 1 s a pass, the heading turning."""
+    t = np.arange(0.0, float(passes), 1 / RATE_HZ)
     line, frac = np.floor(t), t - np.floor(t)
     pd.DataFrame(
         {
             "t_s": t,
             "x_mm": -3 + 55.8 * np.where(line % 2 == 0, frac, 1 - frac),
-            "y_mm": -3 + line + frac,
+            "y_mm": y0_mm + line + frac,
             "theta_rad": np.deg2rad(turn_deg) * np.sin(2 * np.pi * t / 7.3),
         }
     ).to_csv(path, index=False)
@@ -150,6 +150,96 @@ def test_auto_knot_spacing_is_scored_with_the_head(calibrated, tmp_path):
     assert steps == sorted(steps, reverse=True)
     assert all(b < 0.97 * a for a, b in zip(scores[:-2], scores[1:-1], strict=True))
     assert sc["chosen_mm"] == steps[int(np.argmin(scores))]
+
+
+def _sensor_points(poses, sensor_xy):
+    """(n, S, 2) world points of the sensors at poses (n, 3)."""
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    return np.stack([poses[:, :2] + np.hstack([c * dx - s * dy, s * dx + c * dy]) for dx, dy in sensor_xy], 1)
+
+
+def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_path):
+    """``calibrate`` says how far each sensor's point is from the run's samples
+    (``sample_distance_mm``, at the quarters of each map cell) and how the maps' error grows
+    with that distance (``error_slope_v_per_mm``, from its hold-outs); the solvers weigh each
+    channel inside the maps by both (``outside_weights``).  Checked on a held-out zigzag
+    halfway between the calibration's passes, turning +-3 deg, at its true poses, against
+    distances measured here from the calibration run's own samples: the weights' distance is
+    the one of the quarter cell the sensor is in, and the residual's excess over the 1 mV noise
+    grows as the slope says."""
+    from scipy.spatial import cKDTree
+
+    from magpipe.field.kernels import workspace
+    from magpipe.solvers.common import N_SETTINGS, outside_weights
+
+    model, doc = calibrated["model"], calibrated["doc"]
+    slope = model.residual_map.error_slope_v_per_mm
+    assert set(doc["residual_map"]["error_slope_v_per_mm"]) == set(model.channels)
+    assert np.all(slope > 0.5e-3) and np.all(slope < 20e-3)  # mV per mm of distance
+    assert "maps' error with the distance to the samples" in calibrated["stderr"]
+    _zigzag(tmp_path / "mid.csv", turn_deg=3.0, passes=24, y0_mm=10.5)
+    log = tmp_path / "mid.parquet"
+    pattern = "crossed" if "crossed" in str(calibrated["paths"][0]) else "superposed"
+    _run(
+        "simulate",
+        "--trajectory",
+        tmp_path / "mid.csv",
+        "--pattern",
+        pattern,
+        *ARRAY,
+        *HEAD,
+        "--seed",
+        9,
+        "-o",
+        log,
+    )
+    lg = read_log(log)
+    poses = np.ascontiguousarray(lg.ref_pose())
+    arr = model.arrays()
+    n, n_c, n_s = len(poses), len(model.channels), arr.sensor_xy.shape[0]
+    h, jac, out = np.empty((n, n_c)), np.empty((n, n_c, 3)), np.zeros((n, n_s), np.int64)
+    predict_many(poses, *arr, h, jac, out)
+    cal_pts = _sensor_points(np.ascontiguousarray(calibrated["log"].ref_pose()), arr.sensor_xy)
+    trees = [cKDTree(cal_pts[:, si]) for si in range(n_s)]
+    pts = _sensor_points(poses, arr.sensor_xy)
+    d = np.stack([trees[si].query(pts[:, si])[0] for si in range(n_s)], 1)
+    quarter = np.floor(2 * (pts - arr.map_origin) / arr.map_step + 0.0) / 2 + 0.25
+    dq = np.stack(
+        [trees[si].query(arr.map_origin[si] + quarter[:, si] * arr.map_step)[0] for si in range(n_s)], 1
+    )
+    # the weights at every 50th pose: noise plus the slope times the quarter's distance
+    st = np.concatenate([np.zeros(N_SETTINGS), np.ones(n_c), slope**2])
+    iv_in = 1.0 / np.asarray(model.noise_v) ** 2
+    ws, iv = workspace(n_s, int(arr.hmax)), np.empty(n_c)
+    hh, jj, oo = np.empty(n_c), np.empty((n_c, 3)), np.zeros(n_s, np.int64)
+    checked = 0
+    for i in range(0, n, 50):
+        outside_weights(poses[i], True, st, arr, iv_in, iv, hh, jj, oo, ws)
+        for c, si in enumerate(arr.ch_sensor):
+            if oo[si] == 0:
+                d_used = np.sqrt((1.0 / iv[c] - 1.0 / iv_in[c]) / slope[c] ** 2)
+                assert d_used == pytest.approx(dq[i, si], abs=0.12)  # the track's points: 0.2 mm apart
+                checked += 1
+    assert checked > 100
+    # the residual's excess over the noise against (slope d)^2, inside the maps
+    r = lg.readings_v - h
+    for c, si in enumerate(arr.ch_sensor):
+        ok = out[:, si] == 0
+        excess = np.sum(r[ok, c] ** 2 - 1e-6) / np.sum(d[ok, si] ** 2)
+        # the hold-outs overestimate it (their stretches leave 2-D holes): measured 0.14-1.08 of it
+        assert 0.1 < excess / slope[c] ** 2 < 1.5, model.channels[c]
+
+
+def test_a_distance_grid_off_the_maps_grid_is_refused(calibrated, tmp_path):
+    from magpipe.errors import FormatError
+
+    doc = json.loads(json.dumps(calibrated["doc"]))
+    grid = doc["residual_map"]["sensors"]["B"]["sample_distance_mm"]
+    doc["residual_map"]["sensors"]["B"]["sample_distance_mm"] = grid[:-1]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    with pytest.raises(FormatError, match="sensor B's sample_distance_mm"):
+        load_model(bad)
 
 
 def test_schema_holds_the_sensor_model_fields(calibrated):

@@ -85,6 +85,10 @@ class ResidualMap:
     coef: np.ndarray  # (S, 3, Gx, Gy) V
     info: dict = field(default_factory=dict)
     holes: np.ndarray | None = None  # (S, Gx, Gy) bool: cells too far from the run's samples
+    # (S, 2 Gx, 2 Gy) mm: each cell's quarters' distance to the run's samples, and (C,) V/mm:
+    # how the maps' error grows with it (magpipe.fieldmap_trust); the solvers weigh by both
+    distance_mm: np.ndarray | None = None
+    error_slope_v_per_mm: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -189,9 +193,19 @@ class FieldModel:
         else:
             rm = self.residual_map
             mc = np.ascontiguousarray(rm.coef, dtype=np.float64)
-            if rm.holes is not None and np.any(rm.holes):  # a 4th plane: cells flagged outside
-                holes = np.asarray(rm.holes, np.float64)[:, None]
-                mc = np.ascontiguousarray(np.concatenate([mc, holes], axis=1))
+            trust = rm.distance_mm is not None and rm.error_slope_v_per_mm is not None
+            if trust or (rm.holes is not None and np.any(rm.holes)):  # a 4th plane: cells flagged outside
+                holes = (
+                    np.zeros(mc[:, :1].shape)
+                    if rm.holes is None
+                    else np.asarray(rm.holes, np.float64)[:, None]
+                )
+                mc = np.concatenate([mc, holes], axis=1)
+            if trust:  # planes 4-7: the distances at quarter (a, b) of cell (i, j) in plane 4 + 2 a + b
+                d = np.asarray(rm.distance_mm, np.float64)
+                d = d.reshape(n_s, mc.shape[2], 2, mc.shape[3], 2).transpose(0, 2, 4, 1, 3)
+                mc = np.concatenate([mc, d.reshape(n_s, 4, mc.shape[2], mc.shape[3])], axis=1)
+            mc = np.ascontiguousarray(mc)
             mo = np.ascontiguousarray(rm.origin_mm, dtype=np.float64)
             step = float(rm.step_mm)
             # the fitted grid inside the taper band (see magpipe.fieldmap): flagged outside it
@@ -357,9 +371,17 @@ class FieldModel:
                         if rm.holes is not None and np.any(rm.holes)
                         else {}
                     )
+                    | (
+                        {"sample_distance_mm": np.round(rm.distance_mm[si], 3).tolist()}
+                        if rm.distance_mm is not None
+                        else {}
+                    )
                     for si, s in enumerate(lay.sensors)
                 },
             }
+            if rm.error_slope_v_per_mm is not None:
+                slopes = np.asarray(rm.error_slope_v_per_mm, float).tolist()
+                doc["residual_map"]["error_slope_v_per_mm"] = dict(zip(lay.channels, slopes, strict=True))
         return doc
 
     def save(self, path):
@@ -459,7 +481,28 @@ def _residual_map(doc, lay, path):
             if len(ij) and (ij.min() < 0 or np.any(ij.max(0) >= coef.shape[2:])):
                 raise FormatError(f"residual_map: sensor {s.id}'s holes lie off its grid", path=path)
             holes[si, ij[:, 0], ij[:, 1]] = True
-    return ResidualMap(float(rd["step_mm"]), origin, coef, rd.get("info", {}), holes)
+    dist, slopes = _map_trust(rd, lay, coef.shape[2:], path)
+    return ResidualMap(float(rd["step_mm"]), origin, coef, rd.get("info", {}), holes, dist, slopes)
+
+
+def _map_trust(rd, lay, grid, path):
+    """The residual map's distances to the samples and error slopes, or (None, None)."""
+    if "error_slope_v_per_mm" not in rd or not all(
+        "sample_distance_mm" in rd["sensors"][s.id] for s in lay.sensors
+    ):
+        return None, None
+    want = (2 * grid[0], 2 * grid[1])
+    dist = np.zeros((len(lay.sensors),) + want)
+    for si, s in enumerate(lay.sensors):
+        d = np.asarray(rd["sensors"][s.id]["sample_distance_mm"], float)
+        if d.shape != want:
+            raise FormatError(
+                f"residual_map: sensor {s.id}'s sample_distance_mm is {d.shape}, its grid needs {want}",
+                path=path,
+            )
+        dist[si] = d
+    slopes = np.array([float(rd["error_slope_v_per_mm"].get(c, 0.0)) for c in lay.channels])
+    return dist, slopes
 
 
 def _dense_form(terms, coef, harmonics):

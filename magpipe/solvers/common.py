@@ -515,9 +515,39 @@ def has_outside_noise(st, m):
 @njit(cache=True, inline="always")
 def outside_weights(pose, known, st, m, inv_var_in, inv_var, h, jac, outside, ws):
     """Set ``inv_var`` (C,): channels of sensors outside a residual map at ``pose`` (all of them
-    where the pose is not ``known``) weigh with the plain model's residual (``st`` tail)."""
+    where the pose is not ``known``) weigh with the plain model's residual (``st``'s first
+    tail).  Inside, where ``st`` has a second tail (each channel's map error slope squared,
+    V^2/mm^2) and the maps their distances to the samples, a channel weighs with its noise
+    plus the map error at its distance d (:mod:`magpipe.fieldmap_trust`): ``1 / (1 / inv_var_in
+    + slope^2 d^2)``."""
     if known:
         predict_m(pose, m, h, jac, outside, ws)
-    for c in range(inv_var.shape[0]):
-        out_c = (not known) or outside[m[4][c]] != 0
-        inv_var[c] = st[N_SETTINGS + c] if out_c else inv_var_in[c]
+    n_c = inv_var.shape[0]
+    graded = known and st.shape[0] >= N_SETTINGS + 2 * n_c and m[8].shape[1] > 4
+    for c in range(n_c):
+        si = m[4][c]
+        if (not known) or outside[si] != 0:
+            inv_var[c] = st[N_SETTINGS + c]
+        elif graded and inv_var_in[c] > 0.0:
+            d = sample_distance(pose, si, m, ws)
+            inv_var[c] = 1.0 / (1.0 / inv_var_in[c] + st[N_SETTINGS + n_c + c] * d * d)
+        else:
+            inv_var[c] = inv_var_in[c]
+
+
+@njit(cache=True, inline="always")
+def sample_distance(pose, si, m, ws):
+    """Distance (mm) from sensor ``si``'s point at ``pose`` to the calibration's samples: the
+    residual map's planes 4-7 at the quarter of its cell the point lies in.  ``ws`` must hold
+    the pose's heading's sensor offsets (plane 6, set by a model call at the pose)."""
+    mc = m[8]
+    step = m[10]
+    gu = (pose[0] + ws[6, si, 4] - m[9][si, 0]) / step
+    gv = (pose[1] + ws[6, si, 5] - m[9][si, 1]) / step
+    iu = int(np.floor(gu))
+    iv = int(np.floor(gv))
+    if iu < 0 or iv < 0 or iu >= mc.shape[2] or iv >= mc.shape[3]:
+        return 99.0  # off the grid (flagged outside before this is asked)
+    a = 1 if gu - iu >= 0.5 else 0
+    b = 1 if gv - iv >= 0.5 else 0
+    return mc[si, 4 + 2 * a + b, iu, iv]
