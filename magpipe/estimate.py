@@ -99,7 +99,8 @@ def _prepare(model, solver_name, settings, noise_v, gap_mm):
         slope = model.residual_map.error_slope_v_per_mm
         if slope is not None and model.residual_map.distance_mm is not None:
             # inside the maps a channel's map error grows with its distance to the samples
-            st = np.concatenate([st, np.asarray(slope, float) ** 2])
+            far = float(model.residual_map.info.get("hole_distance_mm", np.inf))
+            st = np.concatenate([st, np.asarray(slope, float) ** 2, [far]])
     return model, solver, settings, st, inv_var
 
 

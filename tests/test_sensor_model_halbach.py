@@ -207,8 +207,10 @@ def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_p
     dq = np.stack(
         [trees[si].query(arr.map_origin[si] + quarter[:, si] * arr.map_step)[0] for si in range(n_s)], 1
     )
-    # the weights at every 50th pose: noise plus the slope times the quarter's distance
-    st = np.concatenate([np.zeros(N_SETTINGS), np.ones(n_c), slope**2])
+    # the weights at every 50th pose: noise plus the slope times the quarter's distance (growing
+    # as its square beyond the hole distance)
+    far = doc["residual_map"]["info"]["hole_distance_mm"]
+    st = np.concatenate([np.zeros(N_SETTINGS), np.ones(n_c), slope**2, [far]])
     iv_in = 1.0 / np.asarray(model.noise_v) ** 2
     ws, iv = workspace(n_s, int(arr.hmax)), np.empty(n_c)
     hh, jj, oo = np.empty(n_c), np.empty((n_c, 3)), np.zeros(n_s, np.int64)
@@ -218,7 +220,8 @@ def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_p
         for c, si in enumerate(arr.ch_sensor):
             if oo[si] == 0:
                 d_used = np.sqrt((1.0 / iv[c] - 1.0 / iv_in[c]) / slope[c] ** 2)
-                assert d_used == pytest.approx(dq[i, si], abs=0.12)  # the track's points: 0.2 mm apart
+                g = dq[i, si] * max(1.0, dq[i, si] / far)
+                assert d_used == pytest.approx(g, abs=0.12 * max(1.0, 2 * dq[i, si] / far))  # track: 0.2 mm
                 checked += 1
     assert checked > 100
     # the residual's excess over the noise against (slope d)^2, inside the maps

@@ -516,21 +516,26 @@ def has_outside_noise(st, m):
 def outside_weights(pose, known, st, m, inv_var_in, inv_var, h, jac, outside, ws):
     """Set ``inv_var`` (C,): channels of sensors outside a residual map at ``pose`` (all of them
     where the pose is not ``known``) weigh with the plain model's residual (``st``'s first
-    tail).  Inside, where ``st`` has a second tail (each channel's map error slope squared,
-    V^2/mm^2) and the maps their distances to the samples, a channel weighs with its noise
-    plus the map error at its distance d (:mod:`magpipe.fieldmap_trust`): ``1 / (1 / inv_var_in
-    + slope^2 d^2)``."""
+    tail).  Where ``st`` has a second tail (each channel's map error slope squared, V^2/mm^2,
+    then the hole distance, mm) and the maps their distances to the samples, a channel on its
+    sensor's fitted grid weighs with its noise plus the map error at its distance d
+    (:mod:`magpipe.fieldmap_trust`): ``1 / (1 / inv_var_in + slope^2 g^2)``, ``g = d`` up to the
+    hole distance and growing as d^2 beyond it; in a hole never less than the plain model's."""
     if known:
         predict_m(pose, m, h, jac, outside, ws)
     n_c = inv_var.shape[0]
-    graded = known and st.shape[0] >= N_SETTINGS + 2 * n_c and m[8].shape[1] > 4
+    graded = known and st.shape[0] > N_SETTINGS + 2 * n_c and m[8].shape[1] > 4
+    far = st[N_SETTINGS + 2 * n_c] if graded else 1.0
     for c in range(n_c):
         si = m[4][c]
-        if (not known) or outside[si] != 0:
-            inv_var[c] = st[N_SETTINGS + c]
-        elif graded and inv_var_in[c] > 0.0:
-            d = sample_distance(pose, si, m, ws)
-            inv_var[c] = 1.0 / (1.0 / inv_var_in[c] + st[N_SETTINGS + n_c + c] * d * d)
+        inv_plain = st[N_SETTINGS + c]
+        d = sample_distance(pose, si, m, ws) if graded and inv_var_in[c] > 0.0 else -1.0
+        if not known or (outside[si] != 0 and d < 0.0):
+            inv_var[c] = inv_plain
+        elif d >= 0.0:
+            g = d * max(1.0, d / far)
+            iv = 1.0 / (1.0 / inv_var_in[c] + st[N_SETTINGS + n_c + c] * g * g)
+            inv_var[c] = iv if outside[si] == 0 else max(iv, inv_plain)
         else:
             inv_var[c] = inv_var_in[c]
 
@@ -538,16 +543,19 @@ def outside_weights(pose, known, st, m, inv_var_in, inv_var, h, jac, outside, ws
 @njit(cache=True, inline="always")
 def sample_distance(pose, si, m, ws):
     """Distance (mm) from sensor ``si``'s point at ``pose`` to the calibration's samples: the
-    residual map's planes 4-7 at the quarter of its cell the point lies in.  ``ws`` must hold
-    the pose's heading's sensor offsets (plane 6, set by a model call at the pose)."""
+    residual map's planes 4-7 at the quarter of its cell the point lies in; -1 off the fitted
+    grid (the taper band and beyond).  ``ws`` must hold the pose's heading's sensor offsets
+    (plane 6, set by a model call at the pose)."""
     mc = m[8]
     step = m[10]
     gu = (pose[0] + ws[6, si, 4] - m[9][si, 0]) / step
     gv = (pose[1] + ws[6, si, 5] - m[9][si, 1]) / step
     iu = int(np.floor(gu))
     iv = int(np.floor(gv))
-    if iu < 0 or iv < 0 or iu >= mc.shape[2] or iv >= mc.shape[3]:
-        return 99.0  # off the grid (flagged outside before this is asked)
+    bx = (mc.shape[2] - m[11][si, 0]) // 2
+    by = (mc.shape[3] - m[11][si, 1]) // 2
+    if iu < bx or iv < by or iu + 3 >= bx + m[11][si, 0] or iv + 3 >= by + m[11][si, 1]:
+        return -1.0
     a = 1 if gu - iu >= 0.5 else 0
     b = 1 if gv - iv >= 0.5 else 0
     return mc[si, 4 + 2 * a + b, iu, iv]
