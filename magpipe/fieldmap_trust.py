@@ -7,8 +7,11 @@ sensors) a held-out circle read 1.15, 1.40, 1.90 and 2.67 mV rms at d of 0-0.25,
 0.5-0.75 and 0.75-1 mm: the noise, plus a map error of about ``slope * d``
 (``benchmarks/map_weights.py``).  So the solvers weigh a channel inside its sensor's map by
 ``1 / (noise^2 + (slope d)^2)`` (:func:`magpipe.solvers.common.outside_weights`), not alike
-everywhere; cells farther than the hole distance stay flagged outside
-(:func:`magpipe.fieldmap_coverage.far_cells`).
+everywhere.  Cells farther than the hole distance stay flagged outside
+(:func:`magpipe.fieldmap_coverage.far_cells`), and their weight goes on falling with the
+distance (as its square beyond the hole distance), never below the plain model's: a weight
+that dropped at a hole cell's edge put a sample whose true pose had a sensor in the hole, and
+whose estimate did not, 30-260 um off on the held-out circles of ``benchmarks/calibration.py``.
 
 - :func:`sample_distances`: d at the centres of each map cell's four quarters (half a knot
   step apart: at whole cells the weights follow the passes too coarsely, and a held-out circle
