@@ -22,7 +22,11 @@ sensor seed 3), for each pattern:
   the nls fix of ``steps``.
 
 Every estimate starts from a hint at the true start (which pitch and twin is the solvers'
-matter, tested elsewhere); ``report --noise-mv 1`` gives the figures inside the maps.  The
+matter, tested elsewhere); ``report --noise-mv 1`` gives the figures inside the maps, with
+the max an estimator at the bound would show over the same samples (median and p95 of
+``max_at_bound``): a max target below the median is missed more often than not by any
+solver that fixes each sample on its own, and the table says so ("noise floor") where the
+RMSE target is met and the max is within the p95.  The
 logs and outputs stay in ``--work`` (default ``benchmarks/.calibration``): a second run
 reuses what exists, so delete it after changing the code under test.  Takes ~10 min on
 two cores from nothing.
@@ -259,7 +263,18 @@ def run_pattern(work, pattern, solvers, pool):
         ratio = [blk[a]["efficiency"] for a in "xy"]
         mx = [blk[a]["max"] for a in "xy"]
         sig = [blk[a].get("max_sigmas") for a in "xy"]
+        floor = [blk[a].get("max_at_bound") for a in "xy"]
+        floor95 = [blk[a].get("max_at_bound_p95") for a in "xy"]
         ok = max(ratio) <= tr and max(mx) <= tm
+        # over a max target no solver reaches: an estimator at the bound would show more
+        # than the target more often than not (its median max above it), and this max is
+        # within the 95th percentile of that estimator's
+        at_floor = (
+            not ok
+            and max(ratio) <= tr
+            and all(m <= max(tm, f) for m, f in zip(mx, floor95, strict=True))
+            and max(floor) > tm
+        )
         return dict(
             pattern=pattern,
             maps=z,
@@ -271,8 +286,11 @@ def run_pattern(work, pattern, solvers, pool):
             ratio=ratio,
             max=mx,
             max_sigmas=sig,
+            floor=floor,
+            floor95=floor95,
             target=f"<= {tr}x, max <= {tm:g} um",
             ok=ok,
+            at_floor=at_floor,
         )
 
     rows += list(pool.map(one, jobs))
@@ -370,18 +388,28 @@ def main(argv=None):
         "/ bound",
         "max (um)",
         "max / own bound",
+        "max at bound, median",
+        "p95",
     )
     print("| " + " | ".join(head) + " | target | |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- " * (len(head) + 2) + "|")
     for r in rows:
         ok = {True: "ok", False: "OVER", None: ""}[r["ok"]]
+        ok = "noise floor" if r.get("at_floor") else ok
         print(
             f"| {r['pattern']} | {r['maps']} | {r['run']} | {r['solver']} "
             f"| {_fmt(r.get('inside'), '{:.0%}')} "
             f"| {_fmt(r.get('rmse'))} | {_fmt(r.get('ratio'))} | {_fmt(r.get('max'), '{:.1f}')} "
-            f"| {_fmt(r.get('max_sigmas'), '{:.1f}')} | {r['target']} | {ok} |"
+            f"| {_fmt(r.get('max_sigmas'), '{:.1f}')} | {_fmt(r.get('floor'), '{:.1f}')} "
+            f"| {_fmt(r.get('floor95'), '{:.1f}')} | {r['target']} | {ok} |"
         )
-    print(f"\n{sum(r['ok'] is True for r in rows)} of {sum(r['ok'] is not None for r in rows)} targets met")
+    met = sum(r["ok"] is True for r in rows)
+    print(f"\n{met} of {sum(r['ok'] is not None for r in rows)} targets met")
+    floor = sum(bool(r.get("at_floor")) for r in rows)
+    print(
+        f"{floor} more over a max target the noise puts out of reach: RMSE on target, the"
+        " target below the median max at the bound, this max within its p95"
+    )
 
 
 if __name__ == "__main__":

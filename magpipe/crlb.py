@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["crlb", "crlb_std", "rms_bound"]
+__all__ = ["crlb", "crlb_std", "max_at_bound", "rms_bound"]
 
 
 def crlb(model, x_mm, y_mm, theta_rad=0.0, dof=2, noise_v=None, channels_ok=None):
@@ -46,3 +46,39 @@ def rms_bound(std):
     """RMS over samples of a per-sample bound (N, k) -> (k,): the floor of an RMSE."""
     std = np.asarray(std, float)
     return np.sqrt(np.nanmean(std**2, axis=0))
+
+
+def max_at_bound(std, q=0.5, counts=None):
+    """The ``q`` quantile of the largest ``|e|`` over samples whose errors are independent
+    and Gaussian with the per-sample bound ``std``: the max an estimator at the bound shows.
+
+    ``P(max |e| <= m) = prod_i erf(m / (std_i sqrt 2))``, solved for ``m``.  Any estimator
+    that works sample by sample has at least this spread, so a target on the max below it
+    asks for more than the sensors' noise allows; a max far above it is a model error.
+
+    Parameters
+    ----------
+    std : (N,) per-sample Cramer-Rao std; non-finite values are skipped
+    q : quantile, 0 < q < 1 (0.5: the median)
+    counts : (N,) how many samples each ``std`` stands for (a histogram), default 1
+
+    Returns
+    -------
+    float, in the units of ``std``; NaN without a finite std
+    """
+    from scipy.optimize import brentq
+    from scipy.special import erfc
+
+    std = np.asarray(std, float)
+    n = np.ones_like(std) if counts is None else np.asarray(counts, float)
+    ok = np.isfinite(std) & (std > 0) & (n > 0)
+    std, n = std[ok], n[ok]
+    if std.size == 0:
+        return float("nan")
+    scale = np.sqrt(2.0) * std
+
+    def gap(m):
+        return float(np.sum(n * np.log1p(-erfc(m / scale)))) - np.log(q)
+
+    top = std.max()
+    return float(brentq(gap, 1e-3 * top, 40.0 * top, xtol=1e-6 * top))

@@ -108,9 +108,23 @@ def _slip_events(mask):
     return int(np.count_nonzero(np.diff(np.concatenate([[0], mask.astype(np.int8)])) == 1))
 
 
+# per-sample bounds are pooled in bins of 1/1000 of a decade for the max at the bound
+_LOG_STD_LO, _LOG_STD_STEP, _LOG_STD_BINS = -9.0, 1e-3, 12_000
+
+
+def _floors(hist):
+    """(median, p95) of the max at the bound from a histogram over log10 std (see
+    :func:`magpipe.crlb.max_at_bound`); NaN for an empty one."""
+    from .crlb import max_at_bound
+
+    k = np.flatnonzero(hist)
+    centre = 10.0 ** (_LOG_STD_LO + (k + 0.5) * _LOG_STD_STEP)
+    return tuple(max_at_bound(centre, q, counts=hist[k]) for q in (0.5, 0.95))
+
+
 def _crlb_rms(model, x, y, th, dof, channels_ok, err, subsets=(), chunk=100_000):
     """RMS over samples of the Cramer-Rao std (x, y mm, theta rad), over all and over subsets,
-    and the largest error in units of its own sample's std.
+    the largest error in units of its own sample's std, and the max at the bound.
 
     Parameters
     ----------
@@ -122,14 +136,16 @@ def _crlb_rms(model, x, y, th, dof, channels_ok, err, subsets=(), chunk=100_000)
 
     Returns
     -------
-    (rms, max_sigmas) : lists of (dof,) arrays, over all samples, then one per subset
-        (NaN where empty)
+    (rms, max_sigmas, floors) : lists over all samples, then one per subset (NaN where
+        empty): (dof,) arrays, and (dof, 2) arrays of the median and p95 of the largest
+        ``|e|`` an estimator at the bound would show over those samples
     """
     from .crlb import crlb_std
 
     masks = [np.ones(len(x), bool), *subsets]
     ss = np.zeros((len(masks), dof))
     zmax = np.full((len(masks), dof), np.nan)
+    hist = np.zeros((len(masks), dof, _LOG_STD_BINS), np.int64)
     for i in range(0, len(x), chunk):
         sl = slice(i, i + chunk)
         std = crlb_std(
@@ -138,16 +154,23 @@ def _crlb_rms(model, x, y, th, dof, channels_ok, err, subsets=(), chunk=100_000)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = np.abs(err[sl]) / std
         z[~np.isfinite(z)] = np.nan  # no bound where the channels left cannot fix the pose
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b = np.floor((np.log10(std) - _LOG_STD_LO) / _LOG_STD_STEP)
+        b = np.where(np.isfinite(b), np.clip(b, 0, _LOG_STD_BINS - 1), -1).astype(np.int64)
         for k, m in enumerate(masks):
             ss[k] += np.sum(std[m[sl]] ** 2, axis=0)
+            for a in range(dof):
+                bk = b[m[sl], a]
+                hist[k, a] += np.bincount(bk[bk >= 0], minlength=_LOG_STD_BINS)
             if m[sl].any() and np.isfinite(z[m[sl]]).any():
                 zmax[k] = np.fmax(zmax[k], np.nanmax(z[m[sl]], axis=0))
     counts = [int(m.sum()) for m in masks]
     rms = [np.sqrt(s / n) if n else np.full(dof, np.nan) for s, n in zip(ss, counts, strict=True)]
-    return rms, list(zmax)
+    floors = [np.array([_floors(h) for h in hk]) for hk in hist]
+    return rms, list(zmax), floors
 
 
-def _axis_metrics(ax, e, sel, segs, bound, max_sigmas=None):
+def _axis_metrics(ax, e, sel, segs, bound, max_sigmas=None, floor=None):
     """Error statistics of one axis over the samples ``sel``, with their bound and efficiency.
 
     Parameters
@@ -158,10 +181,13 @@ def _axis_metrics(ax, e, sel, segs, bound, max_sigmas=None):
     segs : standstill segments ``(start, stop)`` for the resolution
     bound : RMS Cramer-Rao std over ``sel`` in mm / rad, or None without a model
     max_sigmas : the largest ``|e| / std`` over ``sel`` (each sample's own bound), or None
+    floor : (median, p95) in mm / rad of the largest ``|e|`` an estimator at the bound would
+        show over ``sel``, or None
 
     Returns
     -------
-    dict : unit, rmse, mean, max, p95, p99, resolution, crlb_rms, efficiency, max_sigmas
+    dict : unit, rmse, mean, max, p95, p99, resolution, crlb_rms, efficiency, max_sigmas,
+        max_at_bound, max_at_bound_p95
     """
     m = {"unit": AXIS_UNIT[ax], **_stats(e[sel]), "resolution": _pooled_std(e, sel, segs)}
     b = None if bound is None else float(bound * AXIS_SCALE[ax])
@@ -169,10 +195,14 @@ def _axis_metrics(ax, e, sel, segs, bound, max_sigmas=None):
     m["efficiency"] = m["rmse"] / b if b and m["rmse"] is not None and math.isfinite(b) else None
     z = None if max_sigmas is None else float(max_sigmas)
     m["max_sigmas"] = z if z is not None and math.isfinite(z) else None
+    floor = (None, None) if floor is None else floor
+    for key, v in zip(("max_at_bound", "max_at_bound_p95"), floor, strict=True):
+        v = None if v is None else float(v * AXIS_SCALE[ax])
+        m[key] = v if v is not None and math.isfinite(v) else None
     return m
 
 
-def _inside_maps(err, valid, inside, axes, segs, bound, max_sigmas):
+def _inside_maps(err, valid, inside, axes, segs, bound, max_sigmas, floors):
     """The accuracy over the valid samples inside the field maps: ``accuracy["inside_maps"]``.
 
     Parameters
@@ -183,6 +213,7 @@ def _inside_maps(err, valid, inside, axes, segs, bound, max_sigmas):
     segs : standstill segments for the resolution
     bound : (dof,) RMS Cramer-Rao std over ``inside`` (mm, rad), or None without a model
     max_sigmas : (dof,) the largest error over ``inside`` in its sample's std, or None
+    floors : (dof, 2) the max at the bound over ``inside`` (median, p95), or None
 
     Returns
     -------
@@ -196,7 +227,11 @@ def _inside_maps(err, valid, inside, axes, segs, bound, max_sigmas):
     }
     for k, ax in enumerate(axes):
         doc[ax] = _axis_metrics(
-            ax, err[ax], inside, segs, *((None, None) if bound is None else (bound[k], max_sigmas[k]))
+            ax,
+            err[ax],
+            inside,
+            segs,
+            *((None, None, None) if bound is None else (bound[k], max_sigmas[k], floors[k])),
         )
     return doc
 
@@ -216,11 +251,11 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     axes = ("x", "y", "theta") if run.dof == 3 else ("x", "y")
     outside = valid & ((c["flags"] & F_OUTSIDE_MAP) != 0)
     inside = valid & ~outside if outside.any() else None  # the subset exists where a sample is outside
-    bound = bound_in = z_all = z_in = None
+    bound = bound_in = z_all = z_in = f_all = f_in = None
     if model is not None and valid.any():
         ok = ref.get("channels_ok")
         e_mm = np.column_stack([err[ax][valid] / (AXIS_SCALE[ax]) for ax in axes])
-        (bound, *rest), (z_all, *z_rest) = _crlb_rms(
+        (bound, *rest), (z_all, *z_rest), (f_all, *f_rest) = _crlb_rms(
             model,
             rx[valid],
             ry[valid],
@@ -232,6 +267,7 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
         )
         bound_in = rest[0] if rest else None
         z_in = z_rest[0] if z_rest else None
+        f_in = f_rest[0] if f_rest else None
     acc = {
         "reference": str(ref_path),
         "matched_samples": int(len(idx)),
@@ -246,7 +282,9 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
     any_slip = np.zeros(len(idx), bool)
     for k, ax in enumerate(axes):
         e = err[ax]
-        m = _axis_metrics(ax, e, valid, segs, *((None, None) if bound is None else (bound[k], z_all[k])))
+        m = _axis_metrics(
+            ax, e, valid, segs, *((None, None, None) if bound is None else (bound[k], z_all[k], f_all[k]))
+        )
         if ax != "theta":
             slip = valid & (np.abs(e) > pitch_mm / 2 * 1e3)
             any_slip |= slip
@@ -259,7 +297,7 @@ def accuracy(run, ref, ref_path, model, pitch_mm, speed_mm_s, min_samples):
         "half_pitch_mm": pitch_mm / 2,
     }
     if inside is not None:
-        acc["inside_maps"] = _inside_maps(err, valid, inside, axes, segs, bound_in, z_in)
+        acc["inside_maps"] = _inside_maps(err, valid, inside, axes, segs, bound_in, z_in, f_in)
     return acc
 
 

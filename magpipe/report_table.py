@@ -68,6 +68,8 @@ def _axis_rows(blocks, axes):
             rows.append((f"  {ax} {name} [{u}]", [_num(_get(b, ax, key)) for b in blocks]))
         rows.append((f"  {ax} RMSE / CRLB", [_num(_get(b, ax, "efficiency")) for b in blocks]))
         rows.append((f"  {ax} max |e| / own CRLB", [_num(_get(b, ax, "max_sigmas")) for b in blocks]))
+        for key, name in (("max_at_bound", "median"), ("max_at_bound_p95", "p95")):
+            rows.append((f"  {ax} max |e| at CRLB, {name} [{u}]", [_num(_get(b, ax, key)) for b in blocks]))
     return rows
 
 

@@ -155,6 +155,12 @@ def test_crlb_and_efficiency(data, tmp_path):
         z = np.abs(t[f"{ax}_mm"] - r[f"{ax}_mm"]) * 1e3 / std[:, k]
         assert acc[ax]["max_sigmas"] == pytest.approx(z.max(), rel=1e-9)
         assert 2.5 < acc[ax]["max_sigmas"] < 6.0
+        # the max at the bound against draws of each sample's error from its own bound
+        draws = np.abs(np.random.default_rng(5).standard_normal((1000, len(std))) * std[:, k]).max(1)
+        assert acc[ax]["max_at_bound"] == pytest.approx(np.median(draws), rel=0.02)
+        assert acc[ax]["max_at_bound_p95"] == pytest.approx(np.percentile(draws, 95), rel=0.03)
+        # an estimator at the bound shows a max inside that spread
+        assert np.percentile(draws, 1) < acc[ax]["max"] < acc[ax]["max_at_bound_p95"]
 
 
 def test_theta_metrics_dof3(data, tmp_path):
