@@ -7,11 +7,15 @@
 What a Makefile over many logs sees is the whole process: interpreter start, imports,
 loading the compiled kernels, reading, solving, writing.  Each figure is the wall time of a
 fresh ``magpipe`` process (the median of several runs) and its peak RSS, set beside two
-floors measured in the same run:
+floors measured in the same run, in turns with what they floor (floor, run, floor, run...):
 
 - start-up: ``python -c "import numpy, pandas, pyarrow.parquet"``;
 - I/O: a process that reads the log with pyarrow and writes a 14-column Parquet table of
   the same rows (what ``estimate`` must do whatever it solves).
+
+Beside each ``--jobs`` speed-up stands its ceiling: the run in order's wall time over its CPU
+time shared by every core (the run in order already reads and writes on threads while it
+solves, so the cores are not idle in it).
 
 The targets are issue 16's; a ratio above its target is marked ``over``.  The model is the
 121-term one (full basis, harmonics 1,3,5,7,9) on kawato3's three two-axis sensors.
@@ -56,18 +60,35 @@ w.close()
 
 
 def timed(cmd, repeat):
-    """(median wall s, max peak RSS MB) of ``cmd`` run ``repeat`` times as a fresh process."""
-    walls, rss = [], []
+    """(median wall s, max peak RSS MB, median CPU s) of ``cmd`` run ``repeat`` times as a
+    fresh process."""
+    walls, rss, cpu = [], [], []
     for _ in range(repeat):
         out = subprocess.run(
-            ["/usr/bin/time", "-f", "%e %M", *cmd], capture_output=True, text=True, env=_env()
+            ["/usr/bin/time", "-f", "%e %M %U %S", *cmd], capture_output=True, text=True, env=_env()
         )
         if out.returncode not in (0, 3):  # 3: the valid-share gate, still a full run
             raise SystemExit(f"{' '.join(map(str, cmd))} failed:\n{out.stderr}")
-        wall, kb = out.stderr.strip().splitlines()[-1].split()
+        wall, kb, user, sys_ = out.stderr.strip().splitlines()[-1].split()
         walls.append(float(wall))
         rss.append(int(kb) / 1024)
-    return statistics.median(walls), max(rss)
+        cpu.append(float(user) + float(sys_))
+    return statistics.median(walls), max(rss), statistics.median(cpu)
+
+
+def timed_turns(cmds, repeat):
+    """:func:`timed` of several commands run in turns, ``repeat`` rounds: a ratio of two of
+    them is measured over the same spell of the machine (whose speed drifts by tens of % over
+    minutes on a shared host)."""
+    runs = [[timed(c, 1) for c in cmds] for _ in range(repeat)]
+    return [
+        (
+            statistics.median(r[i][0] for r in runs),
+            max(r[i][1] for r in runs),
+            statistics.median(r[i][2] for r in runs),
+        )
+        for i in range(len(cmds))
+    ]
 
 
 def _env():
@@ -106,36 +127,49 @@ def main():
             timed(_estimate(small, model, out, s, 3), 1)
             timed(_estimate(small, model, out, s, 2), 1)
 
-        imports, _ = timed([sys.executable, "-c", "import numpy, pandas, pyarrow.parquet"], 2 * args.repeat)
-        helps, _ = timed([*MAGPIPE, "--help"], 2 * args.repeat)
+        # every ratio from commands run in turns (the floor beside what it floors)
+        starts = [
+            [sys.executable, "-c", "import numpy, pandas, pyarrow.parquet"],
+            [*MAGPIPE, "--help"],
+            *(_estimate(small, model, out, s, 3) for s in ("nls", "ukf")),
+        ]
+        (imports, *_), (helps, *_), *small_runs = timed_turns(starts, 2 * args.repeat)
         rows.append(("magpipe --help", "", f"{helps:.2f}", "", f"{helps / imports:.2f}x imports", ""))
-        for s in ("nls", "ukf"):
-            wall, rss = timed(_estimate(small, model, out, s, 3), 2 * args.repeat)
+        for s, (wall, rss, _) in zip(("nls", "ukf"), small_runs, strict=True):
             rows.append(
                 (f"estimate 100 samples, {s}", "", f"{wall:.2f}", f"{rss:.0f}",
                  f"{wall / imports:.2f}x imports", _mark(wall / imports, 1.5))
             )  # fmt: skip
         io_script = tmp / "io_floor.py"
         io_script.write_text(IO_FLOOR)
-        floor, floor_rss = timed([sys.executable, str(io_script), str(big), str(out)], args.repeat)
-        rows.append(
-            (f"I/O floor, {n:,} rows", f"{n / floor:,.0f}", f"{floor:.2f}", f"{floor_rss:.0f}", "1.00x", "")
-        )
+        io_cmd = [sys.executable, str(io_script), str(big), str(out)]
         # the targets at the default --jobs (auto: both cores here, what a user's run does),
         # and each run in order (--jobs 1) beside it: the speed-up of the pieces
         targets = {("nls", 2): 2.5, ("ukf", 2): 3.0, ("nls", 3): 3.5, ("ukf", 3): 4.5}
         for (s, dof), target in targets.items():
-            wall, rss = timed(_estimate(big, model, out, s, dof), args.repeat)
+            cmds = [
+                io_cmd,
+                _estimate(big, model, out, s, dof),
+                _estimate(big, model, out, s, dof, "--jobs", "1"),
+            ]
+            (floor, floor_rss, _), (wall, rss, _), (seq, seq_rss, seq_cpu) = timed_turns(cmds, args.repeat)
+            rows.append(
+                (f"I/O floor, {n:,} rows", f"{n / floor:,.0f}", f"{floor:.2f}", f"{floor_rss:.0f}",
+                 "1.00x", "")
+            )  # fmt: skip
             rows.append(
                 (f"estimate {n:,}, {s} dof {dof}", f"{n / wall:,.0f}", f"{wall:.2f}", f"{rss:.0f}",
                  f"{wall / floor:.2f}x floor", _mark(wall / floor, target))
             )  # fmt: skip
-            seq, rss = timed(_estimate(big, model, out, s, dof, "--jobs", "1"), args.repeat)
+            rss = seq_rss
             speedup = seq / wall
             goal = f">= 1.6: {'ok' if speedup >= 1.6 else 'under'}" if s == "nls" else ""
+            # at best every core busy for the CPU time the run in order took (its reading and
+            # writing threads already overlap its solving)
+            bound = seq / (seq_cpu / (os.cpu_count() or 1))
             rows.append(
                 ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{rss:.0f}",
-                 f"{speedup:.2f}x faster with {os.cpu_count()} jobs", goal)
+                 f"{speedup:.2f}x faster with {os.cpu_count()} jobs (at most {bound:.2f}x)", goal)
             )  # fmt: skip
             if s == "nls":  # the pieces' own speed-up: the solve of a log in memory, no I/O
                 one, two = _in_process(big, model, s, dof, args.repeat)

@@ -185,3 +185,32 @@ def test_unwritable_output_folder_is_found_before_any_work(small, tmp_path, cli)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["t.parquet"]
     r = cli("estimate", log, "--model", model, "-o", tmp_path / "no" / "t.parquet")
     assert r.exit_code == 1 and "output folder" in r.stderr
+
+
+def test_columns_read_as_arrow_holds_them(tmp_path):
+    """Bool (bit-packed), float32 and int columns come back as pyarrow's own conversion gives
+    them, over batches that start mid-byte of the bit buffer."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from magpipe.io.table import iter_batches
+
+    rng = np.random.default_rng(4)
+    n = 1003
+    t = pa.table(
+        {
+            "ok": pa.array(rng.random(n) < 0.5),
+            "f32": pa.array(rng.standard_normal(n).astype(np.float32)),
+            "i16": pa.array(rng.integers(-300, 300, n).astype(np.int16)),
+        }
+    )
+    pq.write_table(t, tmp_path / "t.parquet", row_group_size=250)
+    pf = pq.ParquetFile(tmp_path / "t.parquet")
+    parts = list(iter_batches(pf, ["ok", "f32", "i16"], tmp_path / "t.parquet", batch_rows=77))
+    assert len(parts) > 10
+    ok = np.concatenate([p["ok"] for p in parts])
+    assert ok.dtype == bool and (ok == np.array(t["ok"].to_pylist())).all()
+    f32 = np.concatenate([p["f32"] for p in parts])
+    assert f32.dtype == np.float64 and (f32 == np.array(t["f32"].to_pylist(), np.float64)).all()
+    assert (np.concatenate([p["i16"] for p in parts]) == np.array(t["i16"].to_pylist())).all()

@@ -176,10 +176,16 @@ def _numpy(col):
     return data[col.offset :].copy()
 
 
+def _bools(col):
+    """A numpy bool copy of a null-free Arrow boolean array, from its bit-packed buffer
+    (``pyarrow.compute``'s cast costs a short run 25 ms of imports)."""
+    bits = np.frombuffer(col.buffers()[1], dtype=np.uint8)
+    return np.unpackbits(bits, count=len(col) + col.offset, bitorder="little")[col.offset :].astype(bool)
+
+
 def iter_batches(pf, columns, path, batch_rows=1 << 20):
     """Yield dicts of float/int/bool numpy arrays, ``batch_rows`` rows at a time."""
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     names = set(pf.schema_arrow.names)
     missing = [c for c in columns if c not in names]
@@ -190,12 +196,16 @@ def iter_batches(pf, columns, path, batch_rows=1 << 20):
             out = {}
             for name, col in zip(batch.schema.names, batch.columns, strict=True):
                 t = col.type
-                if pa.types.is_boolean(t):
+                if pa.types.is_boolean(t) and col.null_count == 0:
+                    out[name] = _bools(col)
+                elif pa.types.is_boolean(t):  # nulls read as their slots' bits, as before
+                    import pyarrow.compute as pc
+
                     out[name] = _numpy(pc.cast(col, pa.uint8(), safe=False)).astype(bool)
                 elif pa.types.is_integer(t) and col.null_count == 0:
                     out[name] = _numpy(col)
-                elif (pa.types.is_integer(t) or pa.types.is_floating(t)) and col.null_count == 0:
-                    out[name] = _numpy(pc.cast(col, pa.float64()))
+                elif pa.types.is_floating(t) and col.null_count == 0:
+                    out[name] = _numpy(col).astype(np.float64, copy=False)
                 elif pa.types.is_integer(t) or pa.types.is_floating(t):  # nulls read as NaN
                     out[name] = col.to_numpy(zero_copy_only=False).astype(np.float64)
                 else:
