@@ -13,9 +13,10 @@ floors measured in the same run, in turns with what they floor (floor, run, floo
 - I/O: a process that reads the log with pyarrow and writes a 14-column Parquet table of
   the same rows (what ``estimate`` must do whatever it solves).
 
-Beside each ``--jobs`` speed-up stands its ceiling: the run in order's wall time over its CPU
-time shared by every core (the run in order already reads and writes on threads while it
-solves, so the cores are not idle in it).
+Beside each ``--jobs`` speed-up stands its ceiling: the run in order's wall time over the
+start (a 100-sample run's wall time, serial whatever the jobs) plus the rest of its CPU time
+shared by every core (the run in order already reads and writes on threads while it solves,
+so the cores are not idle in it).
 
 The targets are issue 16's; a ratio above its target is marked ``over``.  The model is the
 121-term one (full basis, harmonics 1,3,5,7,9) on kawato3's three two-axis sensors.
@@ -164,9 +165,10 @@ def main():
             rss = seq_rss
             speedup = seq / wall
             goal = f">= 1.6: {'ok' if speedup >= 1.6 else 'under'}" if s == "nls" else ""
-            # at best every core busy for the CPU time the run in order took (its reading and
-            # writing threads already overlap its solving)
-            bound = seq / (seq_cpu / (os.cpu_count() or 1))
+            # at best: the start serial, then every core busy for the rest of the CPU time the
+            # run in order took (its reading and writing threads already overlap its solving)
+            start, _, start_cpu = small_runs[0]
+            bound = seq / (start + max(seq_cpu - start_cpu, 0.0) / (os.cpu_count() or 1))
             rows.append(
                 ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{rss:.0f}",
                  f"{speedup:.2f}x faster with {os.cpu_count()} jobs (at most {bound:.2f}x)", goal)
