@@ -6,6 +6,9 @@ the compiler (a Kalman filter 1-2 min).  :func:`precompile` runs each solver wit
 ``dof`` on a small simulated log, with a model of each basis (separable and full) and one
 with amplitude states for the filters, through :func:`magpipe.estimate.estimate`, the
 call ``magpipe estimate`` makes, so the kernels that path takes are all in the cache.
+:func:`compile_bytecode` writes magpipe's own ``.pyc`` files first: where
+``PYTHONDONTWRITEBYTECODE`` is set (as on CI machines) Python never writes them, and every
+start compiled magpipe's modules from source (30-40 ms of a 0.4 s short run).
 
     python -m magpipe.precompile        # prints one progress line per run on stderr
 """
@@ -17,7 +20,14 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["precompile", "precompile_runs"]
+__all__ = ["compile_bytecode", "precompile", "precompile_runs"]
+
+
+def compile_bytecode():
+    """Write the bytecode of every magpipe module beside its source; True when all compiled."""
+    import compileall
+
+    return bool(compileall.compile_dir(str(Path(__file__).parent), quiet=1))
 
 
 def precompile_runs():
@@ -99,6 +109,7 @@ def main():
             flush=True,
         )
 
+    compile_bytecode()
     n = precompile(progress)
     done = f"precompiled magpipe's kernels: {n} runs in {time.perf_counter() - t0:.0f} s"
     print(f"\r{done:<80}", file=sys.stderr)

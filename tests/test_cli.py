@@ -100,6 +100,31 @@ def test_cached_kernels_load_without_numbas_compiler_registries(run, tmp_path):
     assert pq.read_table(outs["light"]).equals(pq.read_table(outs["numba"]))
 
 
+def test_precompile_writes_magpipes_bytecode_where_python_would_not():
+    """``make install``'s precompile step writes a .pyc for every magpipe module even with
+    PYTHONDONTWRITEBYTECODE set (Python then never writes them, and each start compiled the
+    modules from source), and Python then loads them instead of the source."""
+    import importlib.util
+    from pathlib import Path
+
+    import magpipe
+
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
+    code = "from magpipe.precompile import compile_bytecode; assert compile_bytecode()"
+    subprocess.run([sys.executable, "-c", code], env=env, check=True)
+    sources = sorted(Path(magpipe.__file__).parent.rglob("*.py"))
+    assert len(sources) > 50
+    for src in sources:
+        pyc = Path(importlib.util.cache_from_source(str(src)))
+        assert pyc.exists() and pyc.stat().st_mtime >= src.stat().st_mtime, src
+    # a fresh interpreter says it imports magpipe.estimate from that bytecode
+    out = subprocess.run(
+        [sys.executable, "-v", "-c", "import magpipe.estimate"], env=env, capture_output=True, text=True
+    )
+    used = f"{importlib.util.cache_from_source(str(Path(magpipe.__file__).parent / 'estimate.py'))} matches"
+    assert used in out.stderr
+
+
 def test_cached_kernels_load_their_bitcode_only_to_link(tmp_path):
     """A cached kernel's bitcode is parsed only when something links against it
     (magpipe.field.jit.lazy_shared_bitcode): the first load lists its symbols, the next uses
