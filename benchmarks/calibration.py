@@ -405,9 +405,9 @@ def main(argv=None):
         )
     met = sum(r["ok"] is True for r in rows)
     print(f"\n{met} of {sum(r['ok'] is not None for r in rows)} targets met")
-    floor = sum(bool(r.get("at_floor")) for r in rows)
+    n_floor = sum(bool(r.get("at_floor")) for r in rows)
     print(
-        f"{floor} more over a max target the noise puts out of reach: RMSE on target, the"
+        f"{n_floor} more over a max target the noise puts out of reach: RMSE on target, the"
         " target below the median max at the bound, this max within its p95"
     )
 

@@ -136,7 +136,8 @@ def main():
         ]
         (imports, *_), (helps, *_), *small_runs = timed_turns(starts, 2 * args.repeat)
         rows.append(("magpipe --help", "", f"{helps:.2f}", "", f"{helps / imports:.2f}x imports", ""))
-        for s, (wall, rss, _) in zip(("nls", "ukf"), small_runs, strict=True):
+        starts_of = dict(zip(("nls", "ukf"), small_runs, strict=True))
+        for s, (wall, rss, _) in starts_of.items():
             rows.append(
                 (f"estimate 100 samples, {s}", "", f"{wall:.2f}", f"{rss:.0f}",
                  f"{wall / imports:.2f}x imports", _mark(wall / imports, 1.5))
@@ -162,15 +163,14 @@ def main():
                 (f"estimate {n:,}, {s} dof {dof}", f"{n / wall:,.0f}", f"{wall:.2f}", f"{rss:.0f}",
                  f"{wall / floor:.2f}x floor", _mark(wall / floor, target))
             )  # fmt: skip
-            rss = seq_rss
             speedup = seq / wall
             goal = f">= 1.6: {'ok' if speedup >= 1.6 else 'under'}" if s == "nls" else ""
             # at best: the start serial, then every core busy for the rest of the CPU time the
             # run in order took (its reading and writing threads already overlap its solving)
-            start, _, start_cpu = small_runs[0]
+            start, _, start_cpu = starts_of[s]  # the same solver's 100-sample run
             bound = seq / (start + max(seq_cpu - start_cpu, 0.0) / (os.cpu_count() or 1))
             rows.append(
-                ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{rss:.0f}",
+                ("  the same, --jobs 1", f"{n / seq:,.0f}", f"{seq:.2f}", f"{seq_rss:.0f}",
                  f"{speedup:.2f}x faster with {os.cpu_count()} jobs (at most {bound:.2f}x)", goal)
             )  # fmt: skip
             if s == "nls":  # the pieces' own speed-up: the solve of a log in memory, no I/O
