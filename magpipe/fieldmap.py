@@ -33,7 +33,8 @@ the uniform cubic B-spline weights of ``gu - iu``; inside iff ``0 <= iu`` and
 The parts: the spline's evaluation and taper in :mod:`magpipe.field.bspline`; where maps can
 go, the knot spacings tried and the coverage and identifiability reports in
 :mod:`magpipe.fieldmap_coverage`; the sparse least squares in :mod:`magpipe.fieldmap_lsq`;
-the head's physical model fitted with the maps in :mod:`magpipe.fieldmap_head`; how far to
+the head's physical model fitted with the maps, and the maps held curl-free with it, in
+:mod:`magpipe.fieldmap_head`; how far to
 trust the maps where a sensor is (its distance to the samples) in
 :mod:`magpipe.fieldmap_trust`.  This module runs the passes over the log and assembles the model.
 """
@@ -57,13 +58,8 @@ from .fieldmap_coverage import (
     identifiability_report,
     step_candidates,
 )
-from .fieldmap_head import SENSOR_PARAMS, fit_sensor_model
-from .fieldmap_lsq import (
-    choose_smooth,
-    curvature_penalty,
-    fold_sets,
-    solve_maps,
-)
+from .fieldmap_head import CURL_CANDIDATES, SENSOR_PARAMS, fit_sensor_model
+from .fieldmap_lsq import fold_sets, solve_sensor_maps
 from .fieldmap_passes import cell_grid, normal_equations, sweep_extent
 from .fieldmap_trust import map_trust
 from .io.log import Log
@@ -159,7 +155,13 @@ class FieldCalResult:
         for sid, p in inf.get("sensor_model", {}).items():
             lines.append(
                 f"  sensor {sid}: y/x gain ratio {np.exp(-p['gain_ratio']):.5f}, axes at "
-                f"{90 - np.rad2deg(p['axis_angle']):.3f} deg, tilts {np.rad2deg(p['tilt_x']):.3f} / "
+                f"{90 - np.rad2deg(p['axis_angle']):.3f} deg"
+                + (
+                    f" turned {np.rad2deg(p['axis_rotation']):.3f} deg (curl weight {p['curl_weight']:g})"
+                    if p.get("curl_weight", 0) > 0
+                    else " (their common turn held by the maps: curl weight 0)"
+                )
+                + f", tilts {np.rad2deg(p['tilt_x']):.3f} / "
                 f"{np.rad2deg(p['tilt_y']):.3f} deg, offsets {1e3 * p['offset_x']:.2f} / "
                 f"{1e3 * p['offset_y']:.2f} mV"
                 + (
@@ -188,6 +190,7 @@ def fit_field_map(
     fit_gain=True,
     fit_position=True,
     holdout_block_mm="auto",
+    curl_weights=CURL_CANDIDATES,
 ):
     """Fit per-sensor residual maps of a calibration run; return a :class:`FieldCalResult`.
 
@@ -219,6 +222,11 @@ def fit_field_map(
         other parameters (where the run turns): a position error moves the sensor's world point
         by ``theta x error``, which the tilts would otherwise take in part (both read as theta
         times the vertical field on the fundamental; the harmonics tell them apart)
+    curl_weights : the weights of the penalty on the in-plane curl of the plain model plus the
+        maps (the field above the magnets is a gradient) tried where the head's model is
+        fitted, relative as ``smooth``; the one with the least held-out residual between
+        passes is kept per sensor.  ``(0.0,)`` leaves the maps free of it, and the axes'
+        common rotation to the maps
 
     The maps end in a band of :func:`taper_knots` knots where they fall smoothly to zero
     (the plain model beyond): a pose leaving the maps moves its estimate smoothly, never
@@ -256,6 +264,7 @@ def fit_field_map(
         path=path,
         fit_gain=fit_gain,
         fit_position=fit_position,
+        curl_weights=tuple(float(k) for k in curl_weights),
     )
     if not auto_step:
         res = _fit_at(source, base, step, **common)
@@ -328,7 +337,9 @@ def _at_run_gap(base, z_lo, z_hi, path):
     return base.with_gap(z_run), {"model_gap_mm": float(base.gap_mm), "log_gap_mm": z_run}
 
 
-def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm):
+def _fit_at(
+    source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_position, block_mm, curl_weights
+):
     """The maps at one knot spacing (passes 2 and 3 and the solve) over the run's extent
     ``ext`` (pass 1, :class:`~magpipe.fieldmap_passes.Extent`): a FieldCalResult."""
     from .field.model import model_fingerprint
@@ -368,7 +379,7 @@ def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_p
             raise ModelError(f"sensor {s.id} has no readings inside its mapped area", path=path)
         wts = weights[col : col + n_ax]
         head = si in phys
-        sol = _solve_sensor(nes[si], wts, (shape, n_comp, two_axis[si]), smooth, folds, head)
+        sol = solve_sensor_maps(nes[si], wts, (shape, n_comp, two_axis[si]), smooth, folds, head)
         chosen[s.id], head_smooth[s.id] = sol.smooth, sol.head_smooth
         if sol.trial is not None:
             tried[s.id] = sol.trial
@@ -394,7 +405,9 @@ def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_p
     head = _Head(np.array(base.offset_v, float), np.zeros((len(lay.channels), 2)), np.zeros((n_s, 2)), {})
     if phys:
         args = (origin, shape, coef, head_smooth, weights, phys, path, smooth == "auto", fit_position)
-        coef, models, nes_p, sols, _ = fit_sensor_model(source, base, step, *args, block_mm, chosen)
+        coef, models, nes_p, sols, _ = fit_sensor_model(
+            source, base, step, *args, block_mm, chosen, curl_weights
+        )
         for si in phys:
             cx0 = lay.channels.index(f"{sensors[si].id}_x")
             c_tr, sol, c_n = sols[si]
@@ -408,8 +421,9 @@ def _fit_at(source, base, step, *, ext, smooth, min_count, path, fit_gain, fit_p
                 holdout_rms[lay.channels[cx0 + ai]] = _rms(ne, c_tr, test)
                 noise_rms[lay.channels[cx0 + ai]] = _rms(ne, c_n, test_n)
             head.sensor_off[si] = sm.p[6:8]
-            names = SENSOR_PARAMS if fit_position else SENSOR_PARAMS[:6]
-            head.params[sensors[si].id] = dict(zip(names, map(float, sm.p), strict=False))
+            keep = [n for n in SENSOR_PARAMS if fit_position or not n.startswith("position")]
+            head.params[sensors[si].id] = {n: float(sm.p[SENSOR_PARAMS.index(n)]) for n in keep}
+            head.params[sensors[si].id]["curl_weight"] = float(sm.curl_weight)
     rms_before = np.sqrt(before_ss / np.maximum(before_n, 1))
     rms_after = np.sqrt(after_ss / np.maximum(before_n, 1))
     ch = lay.channels
@@ -523,57 +537,6 @@ def _holes(sensors, tracks, gap_mm, origin, step, w, h, shape, pad, info):
     for si, f in enumerate(far):
         holes[si, pad : pad + w, pad : pad + h] = f
     return holes
-
-
-class _Solved(NamedTuple):
-    """One sensor's maps solved (:func:`_solve_sensor`)."""
-
-    smooth: float  # the maps' smoothing
-    head_smooth: float  # the smoothing the head's parameters are fitted with
-    trial: object  # the candidates tried with stretches of track held out (None: not chosen)
-    trial_rows: object  # and with every 5th sample held out (None: not tried)
-    c_tr: np.ndarray  # on the training rows: the held-out score
-    c_n: np.ndarray  # on the training rows of the every-5th split: the solvers' noise
-    c_all: np.ndarray  # on every row at ``smooth``: the residual after, the gain ratio
-    c: np.ndarray  # the maps kept (at ``head_smooth`` where the head is fitted)
-
-
-def _solve_sensor(nes_s, wts, grid, smooth, folds, head):
-    """Solve one sensor's maps from its normal equations ``nes_s`` (one per axis) on the
-    ``grid`` (shape, components, whether a gain ratio is fitted): the smoothing chosen with
-    stretches of track held out and, where that split is not the every-5th-sample one, the
-    heavier of both choices; ``head``: the head's parameters will be fitted with these maps.
-    Returns a :class:`_Solved`."""
-    train, test, train_n, test_n, every = folds
-    shape, n_comp, with_gain = grid
-    n_coef = shape[0] * shape[1] * n_comp + int(with_gain)
-    pen = curvature_penalty(shape[0], shape[1], n_comp)
-    if with_gain:  # the gain difference is not smoothed
-        import scipy.sparse as sp
-
-        pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
-    chosen, c_tr, trial = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train, held=test)
-    smooth_n, c_h, trial_n = chosen, None, None
-    if smooth == "auto" and train_n != train:
-        # every 5th sample held out chooses too: the maps take the heavier of the two
-        # choices (the stretches alone can choose a lighter smoothing that leaves the
-        # maps' noise where they are well sampled)
-        smooth_n, c_h, trial_n = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
-        if smooth_n > chosen:
-            chosen = smooth_n
-            c_tr = solve_maps(nes_s, wts, pen, smooth_n, train, n_coef, x0=c_tr)
-    c = solve_maps(nes_s, wts, pen, chosen, every, n_coef, x0=c_tr)
-    c_n = c_tr if train_n == train else solve_maps(nes_s, wts, pen, chosen, train_n, n_coef, x0=c)
-    c_all, head_smooth = c, chosen
-    if head and train_n != train:
-        # the head's parameters are fitted with maps smoothed as every 5th sample held out
-        # says: the stretches' heavier smoothing biases the maps where they are well
-        # sampled, and the axes and tilts would take the bias
-        if smooth != "auto":
-            smooth_n, c_h, _ = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
-        head_smooth = smooth_n
-        c = solve_maps(nes_s, wts, pen, head_smooth, every, n_coef, x0=c_h)
-    return _Solved(chosen, head_smooth, trial, trial_n, c_tr, c_n, c_all, c)
 
 
 def calibrate_field(

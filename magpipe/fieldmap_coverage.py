@@ -222,19 +222,22 @@ def identifiability_report(sensors, th_within, fitted, fit_position):
     out = {}
     for si, s in enumerate(sensors):
         two = "x" in s.axes and "y" in s.axes
-        never = ["common gain and in-plane rotation of its axes (the maps take them)"]
+        never = ["common gain (the maps take it)"]
         if not fit_position:
             never.append("position error (not fitted: with rotation the tilts take part of it)")
         entry = {"theta_within_cell_deg": float(np.rad2deg(th_within[si])), "not_determined": never}
         if two and fitted[si]:
             entry["fitted"] = ["offsets", "x/y gain ratio", "angle between the axes", "tilts out of plane"]
             entry["fitted"] += ["position error"] if fit_position else []
+            # by the maps' curl (left to the maps where its chosen weight is 0: sensor_model)
+            entry["fitted"] += ["common rotation of the axes"]
         elif two:
             entry["fitted"] = []
             entry["not_determined"] = [
                 "offsets apart from the maps",
                 "x/y gain ratio",
                 "angle between the axes",
+                "common rotation of the axes",
                 "tilts out of plane",
             ] + never
             entry["advice"] = (

@@ -7,11 +7,15 @@ scaled per sample, dense parameter columns) give the sparse rows; :class:`Normal
 accumulates A'A, A'r, r'r per channel over batches, apart for the training rows and the
 held-out ones (every :data:`HOLDOUT_EVERY`-th sample, or stretch of track:
 :func:`pose_batches`); :func:`solve_maps` and
-:func:`solve_maps_and_params` solve with the curvature penalty of :func:`curvature_penalty`,
-and :func:`choose_smooth` picks its weight by the held-out residual.
+:func:`solve_maps_and_params` solve with the curvature penalty of :func:`curvature_penalty`
+(the latter also with a penalty on the maps' curl, :func:`curl_rows`), :func:`choose_smooth`
+picks its weight by the held-out residual, and :func:`solve_sensor_maps` solves one sensor's
+maps with it.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,6 +33,7 @@ __all__ = [
     "pose_batches",
     "fold_sets",
     "curvature_penalty",
+    "curl_rows",
     "spline_terms",
     "design_rows",
     "design_rows_weighted",
@@ -36,6 +41,8 @@ __all__ = [
     "solve_maps",
     "solve_maps_and_params",
     "choose_smooth",
+    "SensorSolution",
+    "solve_sensor_maps",
 ]
 
 
@@ -113,6 +120,37 @@ def curvature_penalty(gx, gy, n_comp):
     dxy = sp.kron(d(gx, 1), d(gy, 1))
     p = d2x.T @ d2x + d2y.T @ d2y + 2.0 * (dxy.T @ dxy)
     return sp.kron(p, sp.identity(n_comp)).tocsc()
+
+
+def _bspline3_slopes(u):
+    """d/du of :func:`~magpipe.field.bspline.bspline3_weights` (N, 4)."""
+    u = np.asarray(u, float)
+    return np.stack([-0.5 * (1 - u) ** 2, -2 * u + 1.5 * u * u, 0.5 + u - 1.5 * u * u, 0.5 * u * u], axis=-1)
+
+
+CURL_POINTS = (0.25, 0.75)  # where in each cell (fractions of a step, both ways) the curl is taken
+
+
+def curl_rows(origin, step, shape):
+    """Sparse rows (P, Gx*Gy*2) giving the in-plane curl ``dMy/dx - dMx/dy`` (V/mm) of a map of
+    x and y components (interleaved) at ``len(CURL_POINTS)**2`` points in every cell whose
+    knots are all on the grid, and those points' world coordinates (P,), (P,)."""
+    import scipy.sparse as sp
+
+    nu, nv = shape[0] - 3, shape[1] - 3
+    f = np.asarray(CURL_POINTS, float)
+    iu, iv, fu, fv = (a.ravel() for a in np.meshgrid(np.arange(nu), np.arange(nv), f, f, indexing="ij"))
+    wu, wv = bspline3_weights(fu), bspline3_weights(fv)
+    du, dv = _bspline3_slopes(fu) / step, _bspline3_slopes(fv) / step
+    a, b = np.repeat(np.arange(4), 4), np.tile(np.arange(4), 4)
+    node = (iu[:, None] + a) * shape[1] + (iv[:, None] + b)  # (P, 16)
+    d_my_dx = du[:, a] * wv[:, b]
+    d_mx_dy = wu[:, a] * dv[:, b]
+    data = np.concatenate([-d_mx_dy, d_my_dx], axis=1)
+    cols = np.concatenate([node * 2, node * 2 + 1], axis=1)
+    rows = np.repeat(np.arange(len(iu)), 32)
+    c = sp.csr_matrix((data.ravel(), (rows, cols.ravel())), shape=(len(iu), shape[0] * shape[1] * 2))
+    return c, origin[0] + (iu + fu) * step, origin[1] + (iv + fv) * step
 
 
 def spline_terms(px, py, origin, step, shape):
@@ -244,10 +282,14 @@ def solve_maps(sensor_nes, weights, penalty, smooth, folds, n_coef, x0=None):
     return x
 
 
-def solve_maps_and_params(nes_s, wts, pen, smooth, folds, n_map, free):
+def solve_maps_and_params(nes_s, wts, pen, smooth, folds, n_map, free, curl=None):
     """:func:`solve_maps` for maps and a few unpenalized parameters (``free`` (P,) those fitted,
     the rest held at zero): the parameters by their Schur complement, the maps by one
-    sparse factorization (the parameters' dense columns would slow conjugate gradients)."""
+    sparse factorization (the parameters' dense columns would slow conjugate gradients).
+
+    ``curl``: (C'C, C'f, weight) of a penalty ``weight |C m + f|^2`` on the maps ``m`` (the
+    in-plane curl of the maps plus the plain model's, :func:`curl_rows`), weight relative to
+    the mean data weight per coefficient, as ``smooth``."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import splu
 
@@ -259,10 +301,15 @@ def solve_maps_and_params(nes_s, wts, pen, smooth, folds, n_map, free):
     a = sp.csr_matrix(a)
     lam = smooth * max(float(a.diagonal()[:n_map].mean()), 1e-300)
     idx = np.flatnonzero(free) + n_map
-    amm = (a[:n_map, :n_map] + lam * pen).tocsc()
+    amm = a[:n_map, :n_map] + lam * pen
+    bm = b[:n_map]
+    if curl is not None:
+        ctc, ctf, kappa = curl
+        lam_c = kappa * lam / smooth
+        amm, bm = amm + lam_c * ctc, bm - lam_c * ctf
     amp = a[:n_map][:, idx].toarray()
-    lu = splu(amm, permc_spec="COLAMD")
-    x = lu.solve(np.column_stack([b[:n_map], amp]))
+    lu = splu(amm.tocsc(), permc_spec="COLAMD")
+    x = lu.solve(np.column_stack([bm, amp]))
     p = np.zeros(0)
     if len(idx):
         schur = a[idx][:, idx].toarray() - amp.T @ x[:, 1:]
@@ -302,3 +349,54 @@ def choose_smooth(nes_s, wts, pen, n_coef, smooth, x0=None, train=(0,), held=(1,
         else:
             break
     return best, trial[best][1], [{"smooth": k, "holdout_rms_v": trial[k][0]} for k in sorted(trial)]
+
+
+class SensorSolution(NamedTuple):
+    """One sensor's maps solved (:func:`solve_sensor_maps`)."""
+
+    smooth: float  # the maps' smoothing
+    head_smooth: float  # the smoothing the head's parameters are fitted with
+    trial: object  # the candidates tried with stretches of track held out (None: not chosen)
+    trial_rows: object  # and with every 5th sample held out (None: not tried)
+    c_tr: np.ndarray  # on the training rows: the held-out score
+    c_n: np.ndarray  # on the training rows of the every-5th split: the solvers' noise
+    c_all: np.ndarray  # on every row at ``smooth``: the residual after, the gain ratio
+    c: np.ndarray  # the maps kept (at ``head_smooth`` where the head is fitted)
+
+
+def solve_sensor_maps(nes_s, wts, grid, smooth, folds, head):
+    """Solve one sensor's maps from its normal equations ``nes_s`` (one per axis) on the
+    ``grid`` (shape, components, whether a gain ratio is fitted): the smoothing chosen with
+    stretches of track held out and, where that split is not the every-5th-sample one, the
+    heavier of both choices; ``head``: the head's parameters will be fitted with these maps.
+    Returns a :class:`SensorSolution`."""
+    train, test, train_n, test_n, every = folds
+    shape, n_comp, with_gain = grid
+    n_coef = shape[0] * shape[1] * n_comp + int(with_gain)
+    pen = curvature_penalty(shape[0], shape[1], n_comp)
+    if with_gain:  # the gain difference is not smoothed
+        import scipy.sparse as sp
+
+        pen = sp.block_diag([pen, sp.csc_matrix((1, 1))]).tocsc()
+    chosen, c_tr, trial = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train, held=test)
+    smooth_n, c_h, trial_n = chosen, None, None
+    if smooth == "auto" and train_n != train:
+        # every 5th sample held out chooses too: the maps take the heavier of the two
+        # choices (the stretches alone can choose a lighter smoothing that leaves the
+        # maps' noise where they are well sampled)
+        smooth_n, c_h, trial_n = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
+        if smooth_n > chosen:
+            chosen = smooth_n
+            c_tr = solve_maps(nes_s, wts, pen, smooth_n, train, n_coef, x0=c_tr)
+    c = solve_maps(nes_s, wts, pen, chosen, every, n_coef, x0=c_tr)
+    c_n = c_tr if train_n == train else solve_maps(nes_s, wts, pen, chosen, train_n, n_coef, x0=c)
+    c_all, head_smooth = c, chosen
+    if head and train_n != train:
+        # the head's parameters are fitted with maps smoothed as every 5th sample held out
+        # says: the stretches' heavier smoothing biases the maps where they are well
+        # sampled, and the axes and tilts would take the bias
+        if smooth != "auto":
+            smooth_n, c_h, _ = choose_smooth(nes_s, wts, pen, n_coef, smooth, train=train_n, held=test_n)
+        head_smooth = smooth_n
+        c = solve_maps(nes_s, wts, pen, head_smooth, every, n_coef, x0=c_h)
+    return SensorSolution(chosen, head_smooth, trial, trial_n, c_tr, c_n, c_all, c)

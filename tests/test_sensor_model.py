@@ -101,14 +101,17 @@ def test_turning_run_recovers_gains_and_axes(runs):
     drawn = runs["turning"].meta["simulation"]["drawn"]
     g, ax, ti = (np.asarray(drawn[k]) for k in ("gain", "axis_rad", "tilt_rad"))
     sm = res.info["sensor_model"]
+    # measured: gains within 0.015 %, each axis's angle within 0.009 deg, tilts 0.006 deg
     for si, sid in enumerate("ABC"):
         p, cx = sm[sid], 2 * si
         assert abs(np.exp(-p["gain_ratio"]) - g[cx + 1] / g[cx]) < 5e-4  # 0.05 %
         assert abs(np.rad2deg(p["axis_angle"] - (ax[cx] - ax[cx + 1]))) < 0.05
-        # tilts: within 0.06 deg here (worst 0.056 deg, sensor A's y axis: the maps take a
-        # little of what a tilt does), short of the issue's 0.05 deg
-        assert abs(np.rad2deg(p["tilt_x"] - ti[cx])) < 0.06
-        assert abs(np.rad2deg(p["tilt_y"] - ti[cx + 1])) < 0.06
+        # each axis's own angle: the common rotation the maps' curl determines, +- half the angle
+        assert p["curl_weight"] > 0
+        assert abs(np.rad2deg(p["axis_rotation"] + p["axis_angle"] / 2 - ax[cx])) < 0.05
+        assert abs(np.rad2deg(p["axis_rotation"] - p["axis_angle"] / 2 - ax[cx + 1])) < 0.05
+        assert abs(np.rad2deg(p["tilt_x"] - ti[cx])) < 0.05
+        assert abs(np.rad2deg(p["tilt_y"] - ti[cx + 1])) < 0.05
     assert res.info["identifiability"]["A"]["fitted"]
     # the model carries them: inside its maps its readings hold on the run at every heading
     lg = runs["turning"]
@@ -119,6 +122,23 @@ def test_turning_run_recovers_gains_and_axes(runs):
     inside = out.sum(axis=1) == 0
     assert inside.mean() > 0.7
     assert np.sqrt(np.mean((h - lg.readings_v)[inside] ** 2)) < 1.1e-3
+
+
+def test_without_the_curl_the_common_rotation_is_left_to_the_maps(runs):
+    """At curl weight 0 a map free of the curl holds the axes' common rotation (a turned axis
+    reads a turned field), so it is not fitted, and the summary says so; the angle between the
+    axes is still determined by the turning."""
+    from magpipe.fieldmap import FieldCalResult
+
+    res = fit_field_map(runs["turning"], runs["base"], step_mm=4.0, curl_weights=(0.0,))
+    drawn = runs["turning"].meta["simulation"]["drawn"]
+    ax = np.asarray(drawn["axis_rad"])
+    for si, sid in enumerate("ABC"):
+        p = res.info["sensor_model"][sid]
+        assert p["curl_weight"] == 0 and p["axis_rotation"] == 0
+        assert abs(np.rad2deg(p["axis_angle"] - (ax[2 * si] - ax[2 * si + 1]))) < 0.05
+    assert abs(np.rad2deg(ax[0] + ax[1]) / 2) > 0.05  # the drawn rotation is not nothing
+    assert "held by the maps: curl weight 0" in FieldCalResult(res.model, res.info).summary()
 
 
 def test_flat_run_says_what_it_cannot_determine(runs):

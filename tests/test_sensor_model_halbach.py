@@ -7,12 +7,13 @@ plane, 2.5 mm gap, 1 mV noise) along a zigzag over one pitch plus 5 mm turning +
 is checked against the simulator's drawn head.  The field is not the model's: the maps hold
 the magnets' errors, and the head's parameters are found beside them.
 
-Measured on these runs (recovered - drawn): superposed gain ratios within 0.036 %, the
-angle between each sensor's axes within 0.014 deg, tilts within 0.030 deg, positions within
-6 um; crossed 0.084 %, 0.034 deg, 0.078 deg, 13 um (issue 13 asks 0.05 % and 0.05 deg).
-The test holds gains within 0.1 %, angles within 0.05 deg, tilts within 0.1 deg (0.05 deg
-rms), positions within 20 um rms (of +-0.1 mm drawn), and the readings at every heading
-against the noise.
+Measured on these runs (recovered - drawn), with the maps held curl-free (the field above the
+magnets is a gradient): gain ratios within 0.037 % (superposed) / 0.042 % (crossed), each
+axis's in-plane angle within 0.029 / 0.030 deg, tilts within 0.011 deg, positions 1.5 / 1.4 um
+rms (without the curl: 0.036 / 0.084 %, the angle between the axes within 0.014 / 0.034 deg and
+their common rotation not determined, tilts 0.030 / 0.078 deg, positions 6 / 13 um).  The test
+holds the issue's 0.05 % and 0.05 deg for gains, each axis's angle and the tilts, positions
+within 20 um rms (of +-0.1 mm drawn), and the readings at every heading against the noise.
 """
 
 from __future__ import annotations
@@ -95,14 +96,18 @@ def test_head_parameters_are_recovered(calibrated):
     drawn = calibrated["log"].meta["simulation"]["drawn"]
     g, ax, ti = (np.asarray(drawn[k]) for k in ("gain", "axis_rad", "tilt_rad"))
     sm = calibrated["doc"]["residual_map"]["info"]["sensor_model"]
-    tilt_err = []
+    tilt_err, gain_err, axis_err = [], [], []
     for si, sid in enumerate("ABC"):
         p, cx = sm[sid], 2 * si
-        assert abs(np.exp(-p["gain_ratio"]) - g[cx + 1] / g[cx]) < 1e-3
-        assert abs(np.rad2deg(p["axis_angle"] - (ax[cx] - ax[cx + 1]))) < 0.05
+        assert p["curl_weight"] > 0  # the curl held the maps: the common rotation is fitted
+        gain_err.append(np.exp(-p["gain_ratio"]) - g[cx + 1] / g[cx])
+        # each axis's own in-plane angle: the common rotation plus or minus half their angle
+        for ai, sgn in ((0, 1), (1, -1)):
+            axis_err.append(np.rad2deg(p["axis_rotation"] + sgn * p["axis_angle"] / 2 - ax[cx + ai]))
         tilt_err += [np.rad2deg(p["tilt_x"] - ti[cx]), np.rad2deg(p["tilt_y"] - ti[cx + 1])]
-    assert np.max(np.abs(tilt_err)) < 0.1
-    assert np.sqrt(np.mean(np.square(tilt_err))) < 0.05
+    assert np.max(np.abs(gain_err)) < 5e-4  # 0.05 %
+    assert np.max(np.abs(axis_err)) < 0.05  # deg
+    assert np.max(np.abs(tilt_err)) < 0.05
 
 
 def test_model_json_carries_the_head_and_reads_as_the_head(calibrated):
@@ -165,8 +170,8 @@ def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_p
     channel inside the maps by both (``outside_weights``).  Checked on a held-out zigzag
     halfway between the calibration's passes, turning +-3 deg, at its true poses, against
     distances measured here from the calibration run's own samples: the weights' distance is
-    the one of the quarter cell the sensor is in, and the residual's excess over the 1 mV noise
-    grows as the slope says."""
+    the one of the quarter cell the sensor is in, and the residual is what the weights assume,
+    the 1 mV noise and the slope times the distance."""
     from scipy.spatial import cKDTree
 
     from magpipe.field.kernels import workspace
@@ -175,7 +180,11 @@ def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_p
     model, doc = calibrated["model"], calibrated["doc"]
     slope = model.residual_map.error_slope_v_per_mm
     assert set(doc["residual_map"]["error_slope_v_per_mm"]) == set(model.channels)
-    assert np.all(slope > 0.5e-3) and np.all(slope < 20e-3)  # mV per mm of distance
+    # mV per mm of distance; a channel whose maps held out as well between passes as next to
+    # the samples has none (the curl penalty's maps: 0-1.4 mV/mm, against 1.7-6.7 without it)
+    assert np.all(slope >= 0) and np.all(slope < 20e-3)
+    live = slope > 0.2e-3
+    assert live.sum() >= 3
     assert "maps' error with the distance to the samples" in calibrated["stderr"]
     _zigzag(tmp_path / "mid.csv", turn_deg=3.0, passes=24, y0_mm=10.5)
     log = tmp_path / "mid.parquet"
@@ -218,19 +227,21 @@ def test_the_maps_error_grows_with_the_distance_to_the_samples(calibrated, tmp_p
     for i in range(0, n, 50):
         outside_weights(poses[i], True, st, arr, iv_in, iv, hh, jj, oo, ws)
         for c, si in enumerate(arr.ch_sensor):
-            if oo[si] == 0:
+            if oo[si] == 0 and live[c]:
                 d_used = np.sqrt((1.0 / iv[c] - 1.0 / iv_in[c]) / slope[c] ** 2)
                 g = dq[i, si] * max(1.0, dq[i, si] / far)
                 assert d_used == pytest.approx(g, abs=0.12 * max(1.0, 2 * dq[i, si] / far))  # track: 0.2 mm
                 checked += 1
     assert checked > 100
-    # the residual's excess over the noise against (slope d)^2, inside the maps
+    # the residual's mean square inside the maps against what the weights assume there, the
+    # noise plus (slope d)^2: measured 1.06-1.39 of it on both patterns, 1.68 (superposed A_y)
+    # and 2.28 (crossed C_y) at most: the curl-held maps' error between passes is small (the
+    # zigzag's rms 1.10-1.69 mV against 1 mV of noise) and only partly grows with the distance
     r = lg.readings_v - h
     for c, si in enumerate(arr.ch_sensor):
         ok = out[:, si] == 0
-        excess = np.sum(r[ok, c] ** 2 - 1e-6) / np.sum(d[ok, si] ** 2)
-        # the hold-outs overestimate it (their stretches leave 2-D holes): measured 0.14-1.08 of it
-        assert 0.1 < excess / slope[c] ** 2 < 1.5, model.channels[c]
+        assumed = np.mean(1e-6 + (slope[c] * d[ok, si]) ** 2)
+        assert 0.8 < np.mean(r[ok, c] ** 2) / assumed < 2.5, model.channels[c]
 
 
 def test_a_distance_grid_off_the_maps_grid_is_refused(calibrated, tmp_path):
