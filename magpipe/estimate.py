@@ -244,6 +244,7 @@ class _MotionCheck:
     """
 
     BASE_S = 0.02
+    STRIDE_DIV = 8  # second differences centred every BASE_S / 8 (every sample below 400 Hz)
     RATIO = 3.0  # warn above this many accel_std
 
     def __init__(self):
@@ -259,17 +260,21 @@ class _MotionCheck:
         h = max(1, int(round(self.BASE_S / dt))) if dt > 0.0 else 0
         if not h or len(t) < 2 * h + 1:
             return
-        c = slice(h, len(t) - h)
-        lo, hi = slice(0, len(t) - 2 * h), slice(2 * h, len(t))
+        # centres every h / 8 samples (a 20 ms second difference barely changes between
+        # them; at 10 kHz this check cost 4-5 % of an ekf run, callgrind, every centre)
+        n, k = len(t), max(1, h // self.STRIDE_DIV)
+        c, lo, hi = slice(h, n - h, k), slice(0, n - 2 * h, k), slice(2 * h, n, k)
         tau = t[c] - t[lo]
         ok = valid[lo] & valid[c] & valid[hi] & (np.abs((t[hi] - t[c]) - tau) < 0.1 * tau) & (tau > 0.0)
         if not ok.any():
             return
-        acc = [(cols[k][hi] - 2.0 * cols[k][c] + cols[k][lo])[ok] / tau[ok] ** 2 for k in ("x_mm", "y_mm")]
-        p99 = float(np.percentile(np.hypot(*acc), 99))
+        d2 = [cols[q][hi] - 2.0 * cols[q][c] + cols[q][lo] for q in ("x_mm", "y_mm")]
+        acc2 = (d2[0] * d2[0] + d2[1] * d2[1])[ok] / tau[ok] ** 4  # squared: no hypot per sample
+        p99 = float(np.sqrt(np.percentile(acc2, 99)))
         if p99 > self.p99:
             self.p99, self.dt = p99, dt
-            self.std = float(np.median(np.hypot(cols["std_x_mm"][valid], cols["std_y_mm"][valid])))
+            sx, sy = cols["std_x_mm"][valid], cols["std_y_mm"][valid]
+            self.std = float(np.sqrt(np.median(sx * sx + sy * sy)))
 
     def warnings(self, accel_std):
         lag = 0.5 * self.p99 * self.dt**2
