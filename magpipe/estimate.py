@@ -245,6 +245,7 @@ class _MotionCheck:
 
     BASE_S = 0.02
     STRIDE_DIV = 8  # second differences centred every BASE_S / 8 (every sample below 400 Hz)
+    DT_ROWS = 4096  # the interval: the median over a batch's first rows
     RATIO = 3.0  # warn above this many accel_std
 
     def __init__(self):
@@ -256,12 +257,13 @@ class _MotionCheck:
         t, valid = cols["t_s"], cols["valid"]
         if len(t) < 3:
             return
-        dt = float(np.median(np.diff(t)))
+        dt = float(np.median(np.diff(t[: self.DT_ROWS])))
         h = max(1, int(round(self.BASE_S / dt))) if dt > 0.0 else 0
         if not h or len(t) < 2 * h + 1:
             return
         # centres every h / 8 samples (a 20 ms second difference barely changes between
-        # them; at 10 kHz this check cost 4-5 % of an ekf run, callgrind, every centre)
+        # them): at 10 kHz, over every row, this check cost 8.4-8.8 M instructions per 20k
+        # rows, 4-7 % of an ekf call (callgrind)
         n, k = len(t), max(1, h // self.STRIDE_DIV)
         c, lo, hi = slice(h, n - h, k), slice(0, n - 2 * h, k), slice(2 * h, n, k)
         tau = t[c] - t[lo]
@@ -273,7 +275,7 @@ class _MotionCheck:
         p99 = float(np.sqrt(np.percentile(acc2, 99)))
         if p99 > self.p99:
             self.p99, self.dt = p99, dt
-            sx, sy = cols["std_x_mm"][valid], cols["std_y_mm"][valid]
+            sx, sy = cols["std_x_mm"][c][ok], cols["std_y_mm"][c][ok]  # at the centres
             self.std = float(np.sqrt(np.median(sx * sx + sy * sy)))
 
     def warnings(self, accel_std):
