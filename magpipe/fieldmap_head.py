@@ -215,10 +215,11 @@ def fit_sensor_model(
     A sensor stops at the pass whose step would no longer cut its held-out residual (by
     :data:`PHYS_GAIN`; every 5th sample held out), staying where the step before led; a last
     pass refits the maps alone at the final parameters, smoothed by ``final_smooth`` (the
-    maps' own choice, whole stretches of track held out; default ``smooth``).  Each pass
-    first picks, per sensor, the curl penalty's weight from ``curl_weights`` by the held-out
-    residual with whole stretches of track held out (where the curl helps: between passes);
-    at weight 0 the axes' common rotation is not fitted (the maps would absorb it)."""
+    maps' own choice, whole stretches of track held out; default ``smooth``).  Each pass,
+    and the last pass again at its own smoothing, first picks per sensor the curl penalty's
+    weight from ``curl_weights`` by the held-out residual with whole stretches of track held
+    out (where the curl helps: between passes); at weight 0 the axes' common rotation is not
+    fitted (the maps would absorb it)."""
     from .field.sensor_axes import laplace_z
 
     lay = base.layout

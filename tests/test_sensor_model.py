@@ -3,7 +3,8 @@
 The truth is a potential field (Bx, By, Bz from one scalar potential, written down here in
 closed form), read by a head with +-2 % gains, +-20 mV offsets and axes up to 1 deg off in
 and out of plane (the simulator's draws).  A calibration run that turns by +-5 deg
-determines each two-axis sensor's gain ratio, the angle between its axes and both tilts;
+determines each two-axis sensor's gain ratio, the angle between its axes and both tilts, and
+(the maps held curl-free) the axes' common rotation;
 one that does not turn must say so.
 """
 
